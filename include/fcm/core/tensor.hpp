@@ -1,0 +1,81 @@
+// Tensor conventions shared by every module (docs/conventions.md).
+//
+// A tensor is a row-major Eigen matrix. A batch of B sequences padded to length T is one matrix of
+// B*T rows: row b*T + t holds position t of sample b. Which rows are real is told by a `Padding`.
+#pragma once
+
+#include <Eigen/Core>
+
+#include <cstdint>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace fcm {
+
+using Index = Eigen::Index;
+
+template <class T>
+using Matrix = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+template <class T>
+using RowVector = Eigen::Matrix<T, 1, Eigen::Dynamic, Eigen::RowMajor>;
+
+// Thrown for every violated shape or value contract, so callers can tell misuse from I/O failure.
+struct ShapeError : std::invalid_argument {
+  using std::invalid_argument::invalid_argument;
+};
+
+inline std::string shape_string(Index rows, Index cols) {
+  return "[" + std::to_string(rows) + ", " + std::to_string(cols) + "]";
+}
+
+template <class Derived>
+std::string shape_of(const Eigen::EigenBase<Derived>& m) {
+  return shape_string(m.rows(), m.cols());
+}
+
+inline void require_shape(const std::string& what, Index rows, Index cols, Index want_rows, Index want_cols) {
+  if ((want_rows >= 0 && rows != want_rows) || (want_cols >= 0 && cols != want_cols))
+    throw ShapeError(what + ": expected shape " + shape_string(want_rows, want_cols) + " (-1 = any), got " +
+                     shape_string(rows, cols));
+}
+
+// Which rows of a [B*T, D] batch are real: sample b occupies rows b*T .. b*T + lengths[b] - 1; the rest
+// is padding. A Padding with every length equal to T means "no padding".
+struct Padding {
+  Index batch = 0;
+  Index time = 0;
+  std::vector<Index> lengths;
+
+  Padding() = default;
+  Padding(Index batch_, Index time_) : batch(batch_), time(time_), lengths(static_cast<size_t>(batch_), time_) {}
+  Padding(Index time_, std::vector<Index> lengths_)
+      : batch(static_cast<Index>(lengths_.size())), time(time_), lengths(std::move(lengths_)) {
+    for (Index l : lengths)
+      if (l < 0 || l > time) throw ShapeError("Padding: length " + std::to_string(l) + " outside [0, " + std::to_string(time) + "]");
+  }
+
+  Index rows() const { return batch * time; }
+  Index length(Index b) const { return lengths[static_cast<size_t>(b)]; }
+  bool valid(Index row) const { return row % time < length(row / time); }
+  Index valid_rows() const {
+    Index n = 0;
+    for (Index l : lengths) n += l;
+    return n;
+  }
+  void check_rows(const std::string& what, Index rows_) const {
+    if (rows_ != rows())
+      throw ShapeError(what + ": a batch of " + std::to_string(batch) + " x " + std::to_string(time) + " needs " +
+                       std::to_string(rows()) + " rows, got " + std::to_string(rows_));
+  }
+};
+
+// Zeroes the padded rows in place; used to keep padding exactly zero through every layer that needs it.
+template <class T>
+void zero_padding(Matrix<T>& x, const Padding& pad) {
+  pad.check_rows("zero_padding", x.rows());
+  for (Index b = 0; b < pad.batch; ++b)
+    for (Index t = pad.length(b); t < pad.time; ++t) x.row(b * pad.time + t).setZero();
+}
+
+}  // namespace fcm

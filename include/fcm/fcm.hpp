@@ -1,0 +1,10 @@
+// FlowCoMotion in C++: the umbrella header. Including the area headers (fcm/core.hpp, fcm/nn.hpp, ...)
+// instead keeps compile times down for translation units that need less.
+#pragma once
+
+#define FCM_VERSION_MAJOR 0
+#define FCM_VERSION_MINOR 1
+#define FCM_VERSION_PATCH 0
+
+#include "fcm/core.hpp"
+#include "fcm/nn.hpp"

@@ -1,0 +1,8 @@
+// All neural-network layers. Each layer's contract is in docs/conventions.md.
+#pragma once
+
+#include "fcm/nn/activation.hpp"
+#include "fcm/nn/dropout.hpp"
+#include "fcm/nn/linear.hpp"
+#include "fcm/nn/mlp.hpp"
+#include "fcm/nn/norm.hpp"

@@ -1,0 +1,20 @@
+find_package(Catch2 2.13 REQUIRED)
+include(Catch)
+
+# One test executable from a handful of translation units (each about one area), linked against Catch2's
+# prebuilt main: two cores build it, and adding a test file does not add a link step.
+file(GLOB FCM_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cpp)
+add_executable(fcm_tests ${FCM_TEST_SOURCES} odr_second_tu.cpp)
+target_link_libraries(fcm_tests PRIVATE fcm::fcm fcm_build_flags Catch2::Catch2WithMain)
+target_compile_definitions(fcm_tests PRIVATE
+  FCM_TEST_FIXTURES_DIR="${CMAKE_CURRENT_SOURCE_DIR}/parity/fixtures")
+catch_discover_tests(fcm_tests)
+
+# Packaging: install into a scratch prefix, then build a separate project that uses find_package(fcm).
+add_test(NAME package_consumer
+  COMMAND ${CMAKE_COMMAND}
+    -DFCM_SOURCE_DIR=${PROJECT_SOURCE_DIR}
+    -DWORK_DIR=${CMAKE_CURRENT_BINARY_DIR}/consumer-work
+    -DGENERATOR=${CMAKE_GENERATOR}
+    -DCXX_COMPILER=${CMAKE_CXX_COMPILER}
+    -P ${CMAKE_CURRENT_SOURCE_DIR}/consumer/run_consumer_test.cmake)
