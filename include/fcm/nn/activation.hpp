@@ -51,6 +51,8 @@ class Gelu {
   GeluForm form_;
 };
 
+struct SiluConfig {};
+
 // SiLU(x) = x * sigmoid(x)
 template <class T>
 class Silu {
@@ -58,6 +60,8 @@ class Silu {
   struct Context {
     Matrix<T> x;
   };
+  Silu() = default;
+  explicit Silu(SiluConfig) {}
   Matrix<T> forward(const Matrix<T>& x, Context* ctx = nullptr) const {
     if (ctx) ctx->x = x;
     return x.unaryExpr([](T v) { return v / (T(1) + std::exp(-v)); });
