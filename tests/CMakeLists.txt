@@ -18,3 +18,15 @@ add_test(NAME package_consumer
     -DGENERATOR=${CMAKE_GENERATOR}
     -DCXX_COMPILER=${CMAKE_CXX_COMPILER}
     -P ${CMAKE_CURRENT_SOURCE_DIR}/consumer/run_consumer_test.cmake)
+
+# Compile-failure tests (Eigen's failtest idea): each file must compile as is, and must fail to compile
+# with -DFCM_SHOULD_FAIL, printing the library's own message (the regular expression).
+function(fcm_add_failtest name message)
+  set(src ${CMAKE_CURRENT_SOURCE_DIR}/failtest/${name}.cpp)
+  get_target_property(eigen_inc Eigen3::Eigen INTERFACE_INCLUDE_DIRECTORIES)
+  set(cmd ${CMAKE_CXX_COMPILER} -std=c++20 -fsyntax-only -I${PROJECT_SOURCE_DIR}/include -I${eigen_inc} ${src})
+  add_test(NAME failtest_${name}_ok COMMAND ${cmd})
+  add_test(NAME failtest_${name}_ko COMMAND ${cmd} -DFCM_SHOULD_FAIL)
+  set_tests_properties(failtest_${name}_ko PROPERTIES PASS_REGULAR_EXPRESSION "${message}")
+endfunction()
+fcm_add_failtest(not_a_module "this type is not a module: it must provide")

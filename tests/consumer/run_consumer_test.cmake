@@ -1,4 +1,5 @@
-# Installs fcm into WORK_DIR/prefix and builds tests/consumer as an independent project against it.
+# Installs fcm into WORK_DIR/prefix and builds tests/consumer as an independent project against it, then
+# builds the same project with fcm pulled in by add_subdirectory.
 file(REMOVE_RECURSE ${WORK_DIR})
 set(prefix ${WORK_DIR}/prefix)
 foreach(step
@@ -6,7 +7,10 @@ foreach(step
     "install-fcm;${CMAKE_COMMAND};--install;${WORK_DIR}/fcm-build"
     "configure-consumer;${CMAKE_COMMAND};-S;${FCM_SOURCE_DIR}/tests/consumer;-B;${WORK_DIR}/consumer-build;-G;${GENERATOR};-DCMAKE_PREFIX_PATH=${prefix};-DCMAKE_CXX_COMPILER=${CXX_COMPILER}"
     "build-consumer;${CMAKE_COMMAND};--build;${WORK_DIR}/consumer-build"
-    "run-consumer;${WORK_DIR}/consumer-build/consumer")
+    "run-consumer;${WORK_DIR}/consumer-build/consumer"
+    "configure-subdirectory;${CMAKE_COMMAND};-S;${FCM_SOURCE_DIR}/tests/consumer;-B;${WORK_DIR}/subdir-build;-G;${GENERATOR};-DFCM_SOURCE_DIR=${FCM_SOURCE_DIR};-DCMAKE_CXX_COMPILER=${CXX_COMPILER}"
+    "build-subdirectory;${CMAKE_COMMAND};--build;${WORK_DIR}/subdir-build"
+    "run-subdirectory;${WORK_DIR}/subdir-build/consumer")
   list(POP_FRONT step name)
   execute_process(COMMAND ${step} RESULT_VARIABLE rc OUTPUT_VARIABLE out ERROR_VARIABLE err)
   if(NOT rc EQUAL 0)

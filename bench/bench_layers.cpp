@@ -1,0 +1,120 @@
+// Micro-benchmarks of every layer at the paper's shapes (49 or 196 rows = latent frames, width 512,
+// 8 heads, MLP 2048), with the raw Eigen GEMM of the same shapes as the baseline. Run:
+//   build-native/bench/fcm_bench --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
+#include "bench_common.hpp"
+
+#include <fcm/nn.hpp>
+
+using fcm::Index;
+using fcm::Matrix;
+using fcm::bench::random_input;
+using fcm::bench::set_flops;
+
+namespace {
+
+constexpr Index kWidth = 512;
+constexpr Index kHidden = 2048;
+
+// Baseline: the GEMM a Linear layer performs, y = x W^T, as a bare Eigen product.
+void BM_Gemm_xWt(benchmark::State& state) {
+  const Index rows = state.range(0), in = state.range(1), out = state.range(2);
+  const Matrix<float> x = random_input(rows, in), w = random_input(out, in, 2);
+  Matrix<float> y(rows, out);
+  for (auto _ : state) {
+    y.noalias() = x * w.transpose();
+    benchmark::DoNotOptimize(y.data());
+    benchmark::ClobberMemory();
+  }
+  set_flops(state, 2.0 * rows * in * out);
+}
+BENCHMARK(BM_Gemm_xWt)->Args({49, kWidth, kWidth})->Args({196, kWidth, kWidth})->Args({49, kWidth, kHidden})
+    ->Args({196, kWidth, kHidden})->Args({196, kHidden, kWidth});
+
+void BM_LinearForward(benchmark::State& state) {
+  const Index rows = state.range(0), in = state.range(1), out = state.range(2);
+  fcm::Linear<float> lin(in, out);
+  fcm::initialize<float>(lin, 1);
+  const Matrix<float> x = random_input(rows, in);
+  for (auto _ : state) benchmark::DoNotOptimize(lin.forward(x).data());
+  set_flops(state, 2.0 * rows * in * out);
+}
+BENCHMARK(BM_LinearForward)->Args({49, kWidth, kWidth})->Args({196, kWidth, kWidth})->Args({196, kWidth, kHidden});
+
+void BM_LinearBackward(benchmark::State& state) {
+  const Index rows = state.range(0), in = state.range(1), out = state.range(2);
+  fcm::Linear<float> lin(in, out);
+  fcm::initialize<float>(lin, 1);
+  fcm::Linear<float>::Context ctx;
+  lin.forward(random_input(rows, in), &ctx);
+  const Matrix<float> dy = random_input(rows, out, 3);
+  for (auto _ : state) benchmark::DoNotOptimize(lin.backward(ctx, dy).data());
+  set_flops(state, 4.0 * rows * in * out);  // dW and dx
+}
+BENCHMARK(BM_LinearBackward)->Args({49, kWidth, kWidth})->Args({196, kWidth, kWidth});
+
+void BM_MlpForward(benchmark::State& state) {
+  const Index rows = state.range(0);
+  fcm::Mlp<float> mlp(fcm::MlpConfig{kWidth, kHidden, kWidth});
+  fcm::initialize<float>(mlp, 1);
+  const Matrix<float> x = random_input(rows, kWidth);
+  for (auto _ : state) benchmark::DoNotOptimize(mlp.forward(x).data());
+  set_flops(state, 2.0 * 2.0 * rows * kWidth * kHidden);
+}
+BENCHMARK(BM_MlpForward)->Arg(49)->Arg(196);
+
+void BM_MlpBackward(benchmark::State& state) {
+  const Index rows = state.range(0);
+  fcm::Mlp<float> mlp(fcm::MlpConfig{kWidth, kHidden, kWidth});
+  fcm::initialize<float>(mlp, 1);
+  fcm::Mlp<float>::Context ctx;
+  mlp.forward(random_input(rows, kWidth), &ctx);
+  const Matrix<float> dy = random_input(rows, kWidth, 3);
+  for (auto _ : state) benchmark::DoNotOptimize(mlp.backward(ctx, dy).data());
+  set_flops(state, 2.0 * 4.0 * rows * kWidth * kHidden);
+}
+BENCHMARK(BM_MlpBackward)->Arg(49)->Arg(196);
+
+template <class Layer>
+void unary_forward(benchmark::State& state, Layer layer, Index cols) {
+  const Matrix<float> x = random_input(state.range(0), cols);
+  for (auto _ : state) benchmark::DoNotOptimize(layer.forward(x).data());
+  state.SetItemsProcessed(state.iterations() * x.size());
+}
+template <class Layer>
+void unary_backward(benchmark::State& state, Layer layer, Index cols) {
+  typename Layer::Context ctx;
+  layer.forward(random_input(state.range(0), cols), &ctx);
+  const Matrix<float> dy = random_input(state.range(0), cols, 3);
+  for (auto _ : state) benchmark::DoNotOptimize(layer.backward(ctx, dy).data());
+  state.SetItemsProcessed(state.iterations() * dy.size());
+}
+
+void BM_LayerNormForward(benchmark::State& s) { unary_forward(s, fcm::LayerNorm<float>(kWidth), kWidth); }
+void BM_LayerNormBackward(benchmark::State& s) { unary_backward(s, fcm::LayerNorm<float>(kWidth), kWidth); }
+void BM_RmsNormForward(benchmark::State& s) { unary_forward(s, fcm::RmsNorm<float>(kWidth), kWidth); }
+void BM_RmsNormBackward(benchmark::State& s) { unary_backward(s, fcm::RmsNorm<float>(kWidth), kWidth); }
+void BM_GeluTanhForward(benchmark::State& s) { unary_forward(s, fcm::Gelu<float>(fcm::GeluForm::Tanh), kHidden); }
+void BM_GeluErfForward(benchmark::State& s) { unary_forward(s, fcm::Gelu<float>(fcm::GeluForm::Erf), kHidden); }
+void BM_GeluTanhBackward(benchmark::State& s) { unary_backward(s, fcm::Gelu<float>(fcm::GeluForm::Tanh), kHidden); }
+void BM_SiluForward(benchmark::State& s) { unary_forward(s, fcm::Silu<float>(), kWidth); }
+void BM_SiluBackward(benchmark::State& s) { unary_backward(s, fcm::Silu<float>(), kWidth); }
+BENCHMARK(BM_LayerNormForward)->Arg(49)->Arg(196);
+BENCHMARK(BM_LayerNormBackward)->Arg(49)->Arg(196);
+BENCHMARK(BM_RmsNormForward)->Arg(49)->Arg(196);
+BENCHMARK(BM_RmsNormBackward)->Arg(49)->Arg(196);
+BENCHMARK(BM_GeluTanhForward)->Arg(49)->Arg(196);
+BENCHMARK(BM_GeluErfForward)->Arg(49)->Arg(196);
+BENCHMARK(BM_GeluTanhBackward)->Arg(49)->Arg(196);
+BENCHMARK(BM_SiluForward)->Arg(49)->Arg(196);
+BENCHMARK(BM_SiluBackward)->Arg(49)->Arg(196);
+
+void BM_DropoutTrain(benchmark::State& state) {
+  fcm::Dropout<float> d(0.1);
+  const Matrix<float> x = random_input(state.range(0), kWidth);
+  fcm::Rng rng(1);
+  for (auto _ : state) benchmark::DoNotOptimize(d.forward(x, rng).data());
+  state.SetItemsProcessed(state.iterations() * x.size());
+}
+BENCHMARK(BM_DropoutTrain)->Arg(49)->Arg(196);
+
+}  // namespace
