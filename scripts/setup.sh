@@ -7,7 +7,9 @@ packages=(
   g++ cmake ninja-build pkg-config
   libeigen3-dev xtensor-dev xtl-dev librange-v3-dev nlohmann-json3-dev libcli11-dev
   catch2 libbenchmark-dev
-  python3-torch python3-numpy
+  # the PyTorch peer of the parity tests and side-by-side benchmarks; OpenBLAS so torch does not fall back
+  # to the reference BLAS that Debian installs by default
+  python3-torch python3-numpy libopenblas0-pthread
 )
 
 missing=()

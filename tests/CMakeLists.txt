@@ -30,3 +30,9 @@ function(fcm_add_failtest name message)
   set_tests_properties(failtest_${name}_ko PROPERTIES PASS_REGULAR_EXPRESSION "${message}")
 endfunction()
 fcm_add_failtest(not_a_module "this type is not a module: it must provide")
+
+# The committed parity fixtures must be exactly what the generators produce today.
+find_program(FCM_SYSTEM_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+if(FCM_SYSTEM_PYTHON)
+  add_test(NAME parity_fixtures_fresh COMMAND ${FCM_SYSTEM_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/parity/check_fresh.py)
+endif()

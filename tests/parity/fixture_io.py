@@ -8,7 +8,8 @@ import os
 import numpy as np
 import torch
 
-FIXTURES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fixtures")
+# FCM_FIXTURES_OUT redirects the output (check_fresh.py regenerates into a scratch folder and compares).
+FIXTURES = os.environ.get("FCM_FIXTURES_OUT") or os.path.join(os.path.dirname(os.path.abspath(__file__)), "fixtures")
 
 
 def save_case(name, tensors, meta=None):
