@@ -118,3 +118,74 @@ void BM_DropoutTrain(benchmark::State& state) {
 BENCHMARK(BM_DropoutTrain)->Arg(49)->Arg(196);
 
 }  // namespace
+
+namespace {
+
+// The encoder's temporal downsampling: Conv1d(512 -> 512, k=4, stride 2, pad 1) over 196 frames (MoMask's).
+void BM_Conv1dForward(benchmark::State& state) {
+  const Index batch = 1, time = state.range(0), k = 4;
+  fcm::Conv1d<float> conv(fcm::Conv1dConfig{kWidth, kWidth, k, 2, 1, 1});
+  fcm::initialize<float>(conv, 1);
+  const Matrix<float> x = random_input(batch * time, kWidth);
+  for (auto _ : state) benchmark::DoNotOptimize(conv.forward(x, batch, time).data());
+  set_flops(state, 2.0 * batch * conv.output_length(time) * kWidth * kWidth * k);
+}
+BENCHMARK(BM_Conv1dForward)->Arg(196);
+
+void BM_Conv1dBackward(benchmark::State& state) {
+  const Index batch = 1, time = state.range(0), k = 4;
+  fcm::Conv1d<float> conv(fcm::Conv1dConfig{kWidth, kWidth, k, 2, 1, 1});
+  fcm::initialize<float>(conv, 1);
+  fcm::Conv1d<float>::Context ctx;
+  const Matrix<float> y = conv.forward(random_input(batch * time, kWidth), batch, time, &ctx);
+  const Matrix<float> dy = random_input(y.rows(), y.cols(), 3);
+  for (auto _ : state) benchmark::DoNotOptimize(conv.backward(ctx, dy).data());
+  set_flops(state, 4.0 * batch * conv.output_length(time) * kWidth * kWidth * k);
+}
+BENCHMARK(BM_Conv1dBackward)->Arg(196);
+
+// Multi-scale quantisation resamples the 49-frame latent (64 channels) to 49/8 and back.
+void BM_ResampleAreaDown(benchmark::State& state) {
+  fcm::TimeResample<float> r(fcm::ResampleMode::Area, 49, state.range(0));
+  const Matrix<float> x = random_input(49, 64);
+  for (auto _ : state) benchmark::DoNotOptimize(r.forward(x, 1).data());
+  state.SetItemsProcessed(state.iterations() * x.size());
+}
+BENCHMARK(BM_ResampleAreaDown)->Arg(7)->Arg(13)->Arg(25);
+
+void BM_ResampleLinearUp(benchmark::State& state) {
+  fcm::TimeResample<float> r(fcm::ResampleMode::Linear, state.range(0), 49);
+  const Matrix<float> x = random_input(state.range(0), 64);
+  for (auto _ : state) benchmark::DoNotOptimize(r.forward(x, 1).data());
+  state.SetItemsProcessed(state.iterations() * 49 * 64);
+}
+BENCHMARK(BM_ResampleLinearUp)->Arg(7)->Arg(13)->Arg(25);
+
+void BM_PositionalEmbedding(benchmark::State& state) {
+  fcm::LearnedPositionalEmbedding<float> pos(1024, kWidth);
+  fcm::initialize<float>(pos, 1);
+  const Matrix<float> x = random_input(state.range(0), kWidth);
+  for (auto _ : state) benchmark::DoNotOptimize(pos.forward(x, 1, state.range(0)).data());
+  state.SetItemsProcessed(state.iterations() * x.size());
+}
+BENCHMARK(BM_PositionalEmbedding)->Arg(49)->Arg(196);
+
+void BM_TimestepFeatures(benchmark::State& state) {
+  fcm::TimestepFeatures<float> tf(fcm::TimestepFeaturesConfig{kWidth});
+  const Matrix<float> t = Matrix<float>::Constant(state.range(0), 1, 0.37f);
+  for (auto _ : state) benchmark::DoNotOptimize(tf.forward(t).data());
+  state.SetItemsProcessed(state.iterations() * state.range(0) * kWidth);
+}
+BENCHMARK(BM_TimestepFeatures)->Arg(1)->Arg(32);
+
+void BM_EmbeddingLookup(benchmark::State& state) {
+  fcm::Embedding<float> emb(4096, kWidth);
+  fcm::initialize<float>(emb, 1);
+  std::vector<Index> ids(static_cast<size_t>(state.range(0)));
+  for (size_t i = 0; i < ids.size(); ++i) ids[i] = static_cast<Index>((i * 2654435761u) % 4096);
+  for (auto _ : state) benchmark::DoNotOptimize(emb.forward(ids).data());
+  state.SetItemsProcessed(state.iterations() * state.range(0) * kWidth);
+}
+BENCHMARK(BM_EmbeddingLookup)->Arg(32)->Arg(77);
+
+}  // namespace

@@ -2,10 +2,12 @@
 #pragma once
 
 #include "fcm/nn/activation.hpp"
+#include "fcm/nn/attention.hpp"
 #include "fcm/nn/conv1d.hpp"
 #include "fcm/nn/dropout.hpp"
 #include "fcm/nn/embedding.hpp"
 #include "fcm/nn/linear.hpp"
 #include "fcm/nn/mlp.hpp"
+#include "fcm/nn/modulation.hpp"
 #include "fcm/nn/norm.hpp"
 #include "fcm/nn/resample.hpp"
