@@ -8,3 +8,4 @@
 
 #include "fcm/core.hpp"
 #include "fcm/nn.hpp"
+#include "fcm/optim.hpp"

@@ -7,6 +7,7 @@
 #include "fcm/nn/dropout.hpp"
 #include "fcm/nn/embedding.hpp"
 #include "fcm/nn/linear.hpp"
+#include "fcm/nn/loss.hpp"
 #include "fcm/nn/mlp.hpp"
 #include "fcm/nn/modulation.hpp"
 #include "fcm/nn/norm.hpp"
