@@ -7,5 +7,6 @@
 #define FCM_VERSION_PATCH 0
 
 #include "fcm/core.hpp"
+#include "fcm/io.hpp"
 #include "fcm/nn.hpp"
 #include "fcm/optim.hpp"

@@ -1,13 +1,10 @@
-// Reads a PyTorch parity fixture written by tests/parity/fixture_io.py: a folder of float64 .npy files.
-// An N-d tensor of shape [d0, ..., dk] is returned as a [d0*...*d(k-1), dk] row-major matrix, which is how
-// every fcm layer lays out a batch (and how Parameter stores a [out, in, k] Conv1d weight: [out, in*k] for
-// a 3-d tensor is taken instead from the first dimension, see matrix_rows_first()).
+// Reads a PyTorch parity fixture written by tests/parity/fixture_io.py: a folder of float64 .npy files, read
+// through the library's own validated loader. matrix() returns a tensor [d0, ..., dk] as [d0*...*d(k-1), dk]
+// (the batch layout of every layer); parameter() as [d0, d1*...*dk] (the layout of a Parameter).
 #pragma once
 
 #include <fcm/core.hpp>
-
-#include <xtensor/xarray.hpp>
-#include <xtensor/xnpy.hpp>
+#include <fcm/io/npy.hpp>
 
 #include <catch2/catch.hpp>
 
@@ -27,30 +24,28 @@ class Fixture {
 
   bool has(const std::string& key) const { return std::filesystem::exists(path(key)); }
 
-  std::vector<Index> shape(const std::string& key) const {
-    auto a = load(key);
-    return std::vector<Index>(a.shape().begin(), a.shape().end());
-  }
+  std::vector<Index> shape(const std::string& key) const { return load(key).shape; }
 
   // [d0*...*d(k-1), dk]
   Matrix<double> matrix(const std::string& key) const {
-    auto a = load(key);
-    const Index cols = a.dimension() == 0 ? 1 : static_cast<Index>(a.shape().back());
-    const Index rows = cols == 0 ? 0 : static_cast<Index>(a.size()) / cols;
+    const auto a = load(key);
+    const Index cols = a.shape.empty() ? 1 : a.shape.back();
+    const Index rows = cols == 0 ? 0 : a.numel() / cols;
     return to_matrix(a, rows, cols);
   }
 
   // [d0, d1*...*dk]: the layout of a Parameter (bias [N] -> [1, N]).
   Matrix<double> parameter(const std::string& key) const {
-    auto a = load(key);
-    if (a.dimension() <= 1) return to_matrix(a, 1, static_cast<Index>(a.size()));
-    const Index rows = static_cast<Index>(a.shape()[0]);
-    return to_matrix(a, rows, static_cast<Index>(a.size()) / rows);
+    const auto a = load(key);
+    if (a.shape.size() <= 1) return to_matrix(a, 1, a.numel());
+    const Index rows = a.shape[0];
+    return to_matrix(a, rows, rows == 0 ? 0 : a.numel() / rows);
   }
 
   std::vector<Index> integers(const std::string& key) const {
-    auto a = xt::load_npy<std::int64_t>(path(key));
-    return std::vector<Index>(a.begin(), a.end());
+    if (!has(key)) throw std::runtime_error("parity fixture " + dir_.string() + " has no tensor '" + key + "'");
+    const auto a = load_npy<std::int64_t>(path(key));
+    return std::vector<Index>(a.data.begin(), a.data.end());
   }
 
   double scalar(const std::string& key) const { return matrix(key)(0, 0); }
@@ -97,13 +92,13 @@ class Fixture {
 
  private:
   std::string path(const std::string& key) const { return (dir_ / (key + ".npy")).string(); }
-  xt::xarray<double> load(const std::string& key) const {
+  NpyArray<double> load(const std::string& key) const {
     if (!has(key)) throw std::runtime_error("parity fixture " + dir_.string() + " has no tensor '" + key + "'");
-    return xt::load_npy<double>(path(key));
+    return load_npy<double>(path(key));
   }
-  static Matrix<double> to_matrix(const xt::xarray<double>& a, Index rows, Index cols) {
+  static Matrix<double> to_matrix(const NpyArray<double>& a, Index rows, Index cols) {
     Matrix<double> m(rows, cols);
-    std::copy(a.begin(), a.end(), m.data());
+    std::copy(a.data.begin(), a.data.end(), m.data());
     return m;
   }
   std::filesystem::path dir_;

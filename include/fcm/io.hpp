@@ -1,0 +1,7 @@
+// Serialisation: safetensors (F32/BF16 write; F32/BF16/F16/F64 read), module checkpoints, .npy, atomic files.
+#pragma once
+
+#include "fcm/io/atomic_file.hpp"
+#include "fcm/io/checkpoint.hpp"
+#include "fcm/io/npy.hpp"
+#include "fcm/io/safetensors.hpp"
