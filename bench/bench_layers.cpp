@@ -189,3 +189,88 @@ void BM_EmbeddingLookup(benchmark::State& state) {
 BENCHMARK(BM_EmbeddingLookup)->Arg(32)->Arg(77);
 
 }  // namespace
+
+namespace {
+
+constexpr Index kHeads = 8;
+constexpr Index kTextTokens = 32;  // a typical caption in T5 tokens
+
+double attention_flops(Index rows_q, Index rows_k, bool project_kv) {
+  const double d = kWidth;
+  double f = 2.0 * 2.0 * rows_q * d * d;                  // q and out projections
+  if (project_kv) f += 2.0 * 2.0 * rows_k * d * d;        // k and v projections
+  return f + 2.0 * 2.0 * rows_q * rows_k * d;             // scores and probabilities x values
+}
+
+fcm::MultiHeadAttention<float> make_attention(bool qk_norm) {
+  fcm::MultiHeadAttention<float> a(fcm::AttentionConfig{kWidth, kHeads, 0, qk_norm});
+  fcm::initialize<float>(a, 1);
+  return a;
+}
+
+void BM_SelfAttentionForward(benchmark::State& state) {
+  const Index rows = state.range(0);
+  const auto attn = make_attention(state.range(1) != 0);
+  const Matrix<float> x = random_input(rows, kWidth);
+  const fcm::Padding pad = fcm::Padding::full(1, rows);
+  for (auto _ : state) benchmark::DoNotOptimize(attn.forward_self(x, pad).data());
+  set_flops(state, attention_flops(rows, rows, true));
+}
+BENCHMARK(BM_SelfAttentionForward)->Args({49, 0})->Args({49, 1})->Args({196, 1});
+
+void BM_SelfAttentionBackward(benchmark::State& state) {
+  const Index rows = state.range(0);
+  auto attn = make_attention(true);
+  const fcm::Padding pad = fcm::Padding::full(1, rows);
+  fcm::MultiHeadAttention<float>::Context ctx;
+  attn.forward_self(random_input(rows, kWidth), pad, &ctx);
+  const Matrix<float> dy = random_input(rows, kWidth, 3);
+  for (auto _ : state) benchmark::DoNotOptimize(attn.backward(ctx, dy).dx.data());
+  set_flops(state, 2.0 * attention_flops(rows, rows, true));
+}
+BENCHMARK(BM_SelfAttentionBackward)->Arg(49)->Arg(196);
+
+// Cross-attention to the text memory, recomputing K/V every call ...
+void BM_CrossAttentionForward(benchmark::State& state) {
+  const Index rows = state.range(0);
+  const auto attn = make_attention(true);
+  const Matrix<float> x = random_input(rows, kWidth), memory = random_input(kTextTokens, kWidth, 2);
+  const fcm::Padding qpad = fcm::Padding::full(1, rows), kpad = fcm::Padding::full(1, kTextTokens);
+  for (auto _ : state) benchmark::DoNotOptimize(attn.forward(x, qpad, memory, kpad).data());
+  set_flops(state, attention_flops(rows, kTextTokens, true));
+}
+BENCHMARK(BM_CrossAttentionForward)->Arg(49)->Arg(196);
+
+// ... and with K/V cached once per sample, as every ODE step after the first runs it.
+void BM_CrossAttentionCached(benchmark::State& state) {
+  const Index rows = state.range(0);
+  const auto attn = make_attention(true);
+  const Matrix<float> x = random_input(rows, kWidth);
+  const auto cache = attn.precompute_kv(random_input(kTextTokens, kWidth, 2), fcm::Padding::full(1, kTextTokens));
+  const fcm::Padding qpad = fcm::Padding::full(1, rows);
+  for (auto _ : state) benchmark::DoNotOptimize(attn.forward_cached(x, qpad, cache).data());
+  set_flops(state, attention_flops(rows, kTextTokens, false));
+}
+BENCHMARK(BM_CrossAttentionCached)->Arg(49)->Arg(196);
+
+// adaLN: SiLU -> Linear(512 -> 6*512) on one condition vector per sample, then modulate 49 rows.
+void BM_AdaLnModulation(benchmark::State& state) {
+  const Index batch = state.range(0);
+  fcm::AdaLnModulation<float> mod(fcm::AdaLnModulationConfig{kWidth, kWidth, 6});
+  for (auto& [n, p] : fcm::named_parameters<float>(mod)) p->value = random_input(p->value.rows(), p->value.cols());
+  const Matrix<float> c = random_input(batch, kWidth);
+  for (auto _ : state) benchmark::DoNotOptimize(mod.forward(c).data());
+  set_flops(state, 2.0 * batch * kWidth * 6 * kWidth);
+}
+BENCHMARK(BM_AdaLnModulation)->Arg(1)->Arg(32);
+
+void BM_Modulate(benchmark::State& state) {
+  const Index rows = state.range(0);
+  const Matrix<float> x = random_input(rows, kWidth), shift = random_input(1, kWidth, 2),
+                      scale = random_input(1, kWidth, 3);
+  for (auto _ : state) benchmark::DoNotOptimize(fcm::modulate(x, shift, scale, rows).data());
+  state.SetItemsProcessed(state.iterations() * x.size());
+}
+BENCHMARK(BM_Modulate)->Arg(49)->Arg(196);
+
+}  // namespace

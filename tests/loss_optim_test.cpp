@@ -146,7 +146,7 @@ TEST_CASE("Masked losses average over valid rows only and give padded rows zero 
   CHECK(md.grad == m.grad);
 
   // No padding: the masked loss is the plain loss.
-  const fcm::Padding full(3, 4);
+  const fcm::Padding full = fcm::Padding::full(3, 4);
   CHECK(fcm::masked_mse_loss(pred, target, full).value == Approx(fcm::mse_loss(pred, target).value).epsilon(1e-14));
 
   CHECK_THROWS_AS(fcm::masked_mean(per_row, fcm::Padding(4, {0, 0, 0})), fcm::ShapeError);

@@ -250,7 +250,7 @@ TEST_CASE("Permuting keys together with their values leaves the output unchanged
 TEST_CASE("One head is softmax(q k^T / sqrt(d)) v computed by hand", "[nn][attention]") {
   Mha m(fcm::AttentionConfig{4, 1, 3});
   randomize(m, 31);
-  const Padding qpad(1, 3), kpad(1, 4);  // (batch, time): no padding
+  const Padding qpad = Padding::full(1, 3), kpad = Padding::full(1, 4);  // no padding
   const Matrix<double> x = random_matrix(3, 4, 32), mem = random_matrix(4, 3, 33);
   auto lin = [](fcm::Linear<double>& l, const Matrix<double>& in) {
     Matrix<double> out = in * l.weight().value.transpose();

@@ -3,6 +3,7 @@
 #include <fcm/core.hpp>
 #include <fcm/nn/conv1d.hpp>
 #include <fcm/nn/embedding.hpp>
+#include <fcm/nn/pooling.hpp>
 #include <fcm/nn/resample.hpp>
 #include <fcm/testing/gradcheck.hpp>
 
@@ -375,4 +376,29 @@ TEST_CASE("Linear resampling interpolates a ramp exactly, clamped at both ends",
   CHECK_THROWS_AS(fcm::resample_weights(M::Linear, 0, 3), fcm::ShapeError);
   fcm::TimeResample<float> rs(M::Linear, 4, 8);
   CHECK_THROWS_WITH(rs.forward(Matrix<float>::Zero(9, 2), 2), Contains("TimeResample(linear)"));
+}
+
+TEST_CASE("MaskedMeanPool is eq. (27): gradient-checked, padded rows inert, empty sample gives 0", "[nn][gradcheck]") {
+  const fcm::Padding pad(4, {4, 2, 0});
+  fcm::MaskedMeanPool<double> pool;
+  Matrix<double> x = fcm::testing::random_matrix(12, 3, 31);
+  using Ctx = fcm::MaskedMeanPool<double>::Context;
+  fcm::testing::NoParameters none;
+  auto rep = fcm::testing::check_gradients(
+      none, {x},
+      [&](const std::vector<Matrix<double>>& in) {
+        Ctx c;
+        Matrix<double> y = pool.forward(in[0], pad, &c);
+        return std::pair{y, c};
+      },
+      [&](const Ctx& c, const Matrix<double>& dy) { return std::vector<Matrix<double>>{pool.backward(c, dy)}; });
+  INFO(rep);
+  CHECK(rep.ok);
+
+  const Matrix<double> y = pool.forward(x, pad);
+  const Matrix<double> want0 = x.topRows(4).colwise().sum() / (4 + 1e-6);
+  CHECK((y.row(0) - want0).cwiseAbs().maxCoeff() < 1e-15);
+  CHECK(y.row(2).isZero());
+  x.middleRows(6, 2).setConstant(1e9);  // padding of sample 1
+  CHECK(pool.forward(x, pad) == y);
 }

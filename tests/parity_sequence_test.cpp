@@ -2,6 +2,7 @@
 // positional table, DiT's timestep_embedding, nn.Conv1d (also on a padded batch) and F.interpolate.
 #include <fcm/nn/conv1d.hpp>
 #include <fcm/nn/embedding.hpp>
+#include <fcm/nn/pooling.hpp>
 #include <fcm/nn/resample.hpp>
 
 #include "parity/fixture.hpp"
@@ -146,4 +147,19 @@ TEST_CASE("Linear resampling matches F.interpolate(mode='linear', align_corners=
       check_resample(std::string("resample_linear_") + lengths, fcm::ResampleMode::Linear);
     }
   }
+}
+
+TEST_CASE("MaskedMeanPool matches eq. (27) computed with a torch mask", "[parity][sequence]") {
+  const Fixture fx("pool_masked_mean");
+  in_both_precisions([&](auto tag, double tol) {
+    using T = decltype(tag);
+    const auto shape = batch_shape(fx, "x");
+    const fcm::Padding pad(shape.time, fx.integers("lengths"));
+    fcm::MaskedMeanPool<T> pool;
+    typename fcm::MaskedMeanPool<T>::Context ctx;
+    const Matrix<T> y = pool.forward(fx.matrix("x").cast<T>(), pad, &ctx);
+    Fixture::check_close("pool y", y.template cast<double>(), fx.matrix("y"), tol);
+    const Matrix<T> dx = pool.backward(ctx, fx.matrix("dy").cast<T>());
+    Fixture::check_close("pool dx", dx.template cast<double>(), fx.matrix("dx"), tol);
+  });
 }

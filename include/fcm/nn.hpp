@@ -11,4 +11,5 @@
 #include "fcm/nn/mlp.hpp"
 #include "fcm/nn/modulation.hpp"
 #include "fcm/nn/norm.hpp"
+#include "fcm/nn/pooling.hpp"
 #include "fcm/nn/resample.hpp"

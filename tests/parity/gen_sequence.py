@@ -127,3 +127,15 @@ for t_in, t_out in [(49, 13), (12, 4), (10, 3), (7, 10), (5, 5)]:
     resample_case("area", 2, t_in, t_out)
 for t_in, t_out in [(7, 49), (13, 49), (4, 12), (10, 7), (49, 13)]:
     resample_case("linear", 2, t_in, t_out)
+
+
+# --- Masked temporal mean pooling, the paper's eq. (27): sum_t M_t F_t / (sum_t M_t + eps).
+def pool_case(name, time, lengths, dim=5, eps=1e-6):
+    x = torch.randn(len(lengths), time, dim, requires_grad=True)
+    mask = (torch.arange(time)[None, :] < torch.tensor(lengths)[:, None]).to(x.dtype)
+    y = (mask[..., None] * x).sum(1) / (mask.sum(1, keepdim=True) + eps)
+    dy = backward_with_random_dy(y)
+    save_case(name, {"x": x, "lengths": torch.tensor(lengths), "y": y, "dy": dy, "dx": x.grad}, {"eps": eps})
+
+
+pool_case("pool_masked_mean", 6, [6, 3, 1])

@@ -48,7 +48,11 @@ struct Padding {
   std::vector<Index> lengths;
 
   Padding() = default;
-  Padding(Index batch_, Index time_) : batch(batch_), time(time_), lengths(static_cast<size_t>(batch_), time_) {}
+  // B samples of full length T (no padding). A named factory, not a constructor: Padding(3, {3}) must mean
+  // "T = 3, one sample of length 3", and a (batch, time) constructor would silently win that overload.
+  static Padding full(Index batch_, Index time_) {
+    return Padding(time_, std::vector<Index>(static_cast<size_t>(batch_), time_));
+  }
   Padding(Index time_, std::vector<Index> lengths_)
       : batch(static_cast<Index>(lengths_.size())), time(time_), lengths(std::move(lengths_)) {
     for (Index l : lengths)
@@ -57,7 +61,7 @@ struct Padding {
 
   Index rows() const { return batch * time; }
   Index length(Index b) const { return lengths[static_cast<size_t>(b)]; }
-  bool valid(Index row) const { return row % time < length(row / time); }
+  bool valid(Index row) const { return time > 0 && row % time < length(row / time); }
   Index valid_rows() const {
     Index n = 0;
     for (Index l : lengths) n += l;
