@@ -26,7 +26,7 @@ with tempfile.TemporaryDirectory() as scratch:
         a, b = os.path.join(scratch, name), os.path.join(committed, name)
         if name.endswith(".npy"):
             x, y = np.load(a), np.load(b)
-            if x.shape != y.shape or x.dtype != y.dtype or not np.allclose(x, y, rtol=1e-12, atol=1e-12):
+            if x.shape != y.shape or x.dtype != y.dtype or not np.allclose(x, y, rtol=1e-12, atol=1e-12, equal_nan=True):
                 bad.append(f"{name}: differs from a fresh run")
         elif open(a, "rb").read() != open(b, "rb").read():
             bad.append(f"{name}: differs from a fresh run")

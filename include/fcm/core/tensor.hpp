@@ -25,8 +25,14 @@ struct ShapeError : std::invalid_argument {
   using std::invalid_argument::invalid_argument;
 };
 
+// Appends instead of chaining operator+ on temporaries, which trips GCC 12's -Wrestrict false positive.
 inline std::string shape_string(Index rows, Index cols) {
-  return "[" + std::to_string(rows) + ", " + std::to_string(cols) + "]";
+  std::string s = "[";
+  s += std::to_string(rows);
+  s += ", ";
+  s += std::to_string(cols);
+  s += "]";
+  return s;
 }
 
 template <class Derived>
