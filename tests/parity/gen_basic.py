@@ -52,3 +52,12 @@ run("gelu_erf", torch.nn.GELU(approximate="none"), torch.randn(4, 9) * 2)
 run("gelu_tanh", torch.nn.GELU(approximate="tanh"), torch.randn(4, 9) * 2)
 run("silu", torch.nn.SiLU(), torch.randn(4, 9) * 2)
 run("mlp", Mlp(8, 32, 8, "tanh"), torch.randn(3, 4, 8), {"in": 8, "hidden": 32, "out": 8})
+
+
+# Dropout: torch's RNG cannot be reproduced, so the fixture records torch's output and the C++ test checks the
+# convention: surviving elements are x / (1 - p), and backward through that same mask gives torch's dx.
+x = torch.randn(8, 16, requires_grad=True)
+y = torch.nn.functional.dropout(x, p=0.25, training=True)
+dy = torch.randn_like(y)
+(y * dy).sum().backward()
+save_case("dropout", {"x": x, "y": y, "dy": dy, "dx": x.grad}, {"p": 0.25})
