@@ -275,6 +275,50 @@ TEST_CASE("Conv1d equals its definition and PyTorch's output-length formula", "[
   CHECK(c.weight().value.cols() == 15);
 }
 
+TEST_CASE("Conv1d on wide channels, every kernel size 1..6, matches its definition and gradients in both precisions",
+          "[nn][gradcheck][sequence]") {
+  // im2col / col2im have a compile-time-k path for k <= 4 (vectorised over channels) and a generic one beyond;
+  // 37 channels run the vector bodies and their remainders, which the few-channel cases above never reach.
+  const Index batch = 2, time = 13;
+  for (Index k = 1; k <= 6; ++k) {
+    const fcm::Conv1dConfig cfg{37, 5, k, 2, k % 2 + 1, k / 2, true};  // stride 2, dilation 2 or 1, padding
+    fcm::Conv1d<double> conv(cfg);
+    randomise(conv, 20 + static_cast<std::uint64_t>(k));
+    const Matrix<double> x = random_matrix(batch * time, cfg.in, 30 + static_cast<std::uint64_t>(k));
+    INFO("k=" << k);
+    CHECK(conv.forward(x, batch, time).isApprox(naive_conv1d(conv, x, batch, time), 1e-12));
+
+    using Ctx = fcm::Conv1d<double>::Context;
+    fcm::Conv1d<double> checked = conv;
+    auto rep = check_gradients(
+        checked, {x},
+        [&](const std::vector<Matrix<double>>& in) {
+          Ctx c;
+          Matrix<double> y = checked.forward(in[0], batch, time, &c);
+          return std::pair{y, c};
+        },
+        [&](const Ctx& c, const Matrix<double>& dy) { return std::vector<Matrix<double>>{checked.backward(c, dy)}; });
+    INFO(rep);
+    CHECK(rep.ok);
+
+    // float runs the same code at twice the vector width; it must agree with double to float precision.
+    fcm::Conv1d<float> convf(cfg);
+    convf.weight().value = conv.weight().value.cast<float>();
+    convf.bias().value = conv.bias().value.cast<float>();
+    const Matrix<double> dy = random_matrix(batch * conv.output_length(time), cfg.out, 40);
+    Ctx cd;
+    fcm::Conv1d<float>::Context cf;
+    const Matrix<double> yd = conv.forward(x, batch, time, &cd);
+    const Matrix<float> yf = convf.forward(x.cast<float>(), batch, time, &cf);
+    const Matrix<double> dxd = conv.backward(cd, dy);
+    const Matrix<float> dxf = convf.backward(cf, dy.cast<float>());
+    CHECK(yf.cast<double>().isApprox(yd, 1e-5));
+    CHECK(dxf.cast<double>().isApprox(dxd, 1e-5));
+    CHECK(convf.weight().grad.cast<double>().isApprox(conv.weight().grad, 1e-5));
+    CHECK(convf.bias().grad.cast<double>().isApprox(conv.bias().grad, 1e-5));
+  }
+}
+
 TEST_CASE("Conv1d on a padded batch equals each sample alone and ignores what padding rows hold",
           "[nn][sequence]") {
   fcm::Conv1d<double> conv(fcm::Conv1dConfig{2, 3, 3, 2, 1, 1, true});

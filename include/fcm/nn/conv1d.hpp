@@ -1,15 +1,17 @@
 // Conv1d over the time axis of a [B*T, C] batch, PyTorch's nn.Conv1d (zero padding on both sides).
 //
-// Computed as im2col + one GEMM over the whole batch. The im2col buffer is tap-major (column j*in + c holds
-// input channel c at tap j) so that each tap of each output row is one contiguous copy of an input row; the
-// weight, stored in PyTorch's [out, in, k] order, is permuted to that order per call (out*in*k scalars, small
-// next to the GEMM).
+// Computed as im2col + one GEMM over the whole batch. The im2col buffer is channel-major (column c*k + j
+// holds input channel c at tap j), which is the order of PyTorch's [out, in, k] weight as stored here
+// ([out, in*k]). So every GEMM uses weight_.value / weight_.grad in place: no permuted weight copy and no
+// weight-gradient temporary, each out*in*k scalars per call (4 MB at the encoder's 512 x 512 x 4, whose fresh
+// allocation, page faults and copying cost several times the GEMMs themselves).
 #pragma once
 
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <string>
+#include <type_traits>
 #include <vector>
 
 namespace fcm {
@@ -105,25 +107,14 @@ class Conv1d {
       dyp = &masked;
     }
     const Matrix<T>& dy = *dyp;
-    const Index in = cfg_.in, k = cfg_.kernel;
 
-    const Matrix<T> cols = im2col(ctx.x, ctx.batch, ctx.time, tout);
-    Matrix<T> dw(cfg_.out, k * in);
-    dw.noalias() = dy.transpose() * cols;
-    for (Index o = 0; o < cfg_.out; ++o)
-      Eigen::Map<Matrix<T>>(weight_.grad.row(o).data(), in, k) +=
-          Eigen::Map<const Matrix<T>>(dw.row(o).data(), k, in).transpose();
+    // The buffer holds cols [B*T_out, in*k] for the weight gradient, then is overwritten with dcols (same
+    // shape), so the backward allocates one im2col-sized buffer, not two.
+    Matrix<T> buf = im2col(ctx.x, ctx.batch, ctx.time, tout);
+    weight_.grad.noalias() += dy.transpose() * buf;  // [out, B*T_out] x [B*T_out, in*k]
     if (cfg_.bias) bias_.grad.row(0) += dy.colwise().sum();
-
-    Matrix<T> dcols(dy.rows(), k * in);
-    dcols.noalias() = dy * tap_major_weight();
-    Matrix<T> dx = Matrix<T>::Zero(ctx.batch * ctx.time, in);
-    for (Index b = 0; b < ctx.batch; ++b)
-      for (Index o = 0; o < tout; ++o)
-        for (Index j = 0; j < k; ++j) {
-          const Index src = o * cfg_.stride - cfg_.padding + j * cfg_.dilation;
-          if (src >= 0 && src < ctx.time) dx.row(b * ctx.time + src) += dcols.row(b * tout + o).segment(j * in, in);
-        }
+    buf.noalias() = dy * weight_.value;  // [B*T_out, out] x [out, in*k]
+    Matrix<T> dx = col2im(buf, ctx.batch, ctx.time, tout);
     if (padded) zero_padding(dx, in_pad);
     return dx;
   }
@@ -154,32 +145,85 @@ class Conv1d {
     const Index tout = output_length(time);
     const Matrix<T> cols = im2col(x, batch, time, tout);
     Matrix<T> y(batch * tout, cfg_.out);
-    y.noalias() = cols * tap_major_weight().transpose();
+    y.noalias() = cols * weight_.value.transpose();  // [B*T_out, in*k] x [in*k, out]
     if (cfg_.bias) y.rowwise() += bias_.value.row(0);
     return y;
   }
 
-  // [B*T, in] -> [B*T_out, k*in]; taps that fall in the zero padding stay zero.
+  // Input row of output row o's tap j, or -1 when the tap falls in the zero padding.
+  Index source_row(Index o, Index j, Index time) const {
+    const Index src = o * cfg_.stride - cfg_.padding + j * cfg_.dilation;
+    return src >= 0 && src < time ? src : -1;
+  }
+
+  // [B*T, in] -> cols [B*T_out, in*k], column c*k + j = input channel c at tap j (zero in the padding).
   Matrix<T> im2col(const Matrix<T>& x, Index batch, Index time, Index tout) const {
     const Index in = cfg_.in, k = cfg_.kernel;
-    Matrix<T> cols = Matrix<T>::Zero(batch * tout, k * in);
-    for (Index b = 0; b < batch; ++b)
-      for (Index o = 0; o < tout; ++o)
-        for (Index j = 0; j < k; ++j) {
-          const Index src = o * cfg_.stride - cfg_.padding + j * cfg_.dilation;
-          if (src >= 0 && src < time) cols.row(b * tout + o).segment(j * in, in) = x.row(b * time + src);
+    Matrix<T> cols(batch * tout, in * k);
+    const RowVector<T> zeros = RowVector<T>::Zero(in);  // what a tap in the zero padding reads
+    std::vector<const T*> taps(static_cast<size_t>(k));
+    with_kernel([&](auto kernel) {
+      for (Index b = 0; b < batch; ++b)
+        for (Index o = 0; o < tout; ++o) {
+          for (Index j = 0; j < k; ++j) {
+            const Index src = source_row(o, j, time);
+            taps[static_cast<size_t>(j)] = src >= 0 ? x.row(b * time + src).data() : zeros.data();
+          }
+          interleave_taps<decltype(kernel)::value>(cols.row(b * tout + o).data(), taps.data(), in, k);
         }
+    });
     return cols;
   }
 
-  // [out, in*k] (PyTorch order, column c*k + j) -> [out, k*in] (column j*in + c)
-  Matrix<T> tap_major_weight() const {
+  // The adjoint of im2col: dcols [B*T_out, in*k] -> dx [B*T, in], each tap added back to its input row.
+  Matrix<T> col2im(const Matrix<T>& dcols, Index batch, Index time, Index tout) const {
     const Index in = cfg_.in, k = cfg_.kernel;
-    Matrix<T> w(cfg_.out, k * in);
-    for (Index o = 0; o < cfg_.out; ++o)
-      Eigen::Map<Matrix<T>>(w.row(o).data(), k, in) =
-          Eigen::Map<const Matrix<T>>(weight_.value.row(o).data(), in, k).transpose();
-    return w;
+    Matrix<T> dx = Matrix<T>::Zero(batch * time, in);
+    RowVector<T> discard(in);  // where a tap in the zero padding adds to
+    std::vector<T*> taps(static_cast<size_t>(k));
+    with_kernel([&](auto kernel) {
+      for (Index b = 0; b < batch; ++b)
+        for (Index o = 0; o < tout; ++o) {
+          for (Index j = 0; j < k; ++j) {
+            const Index src = source_row(o, j, time);
+            taps[static_cast<size_t>(j)] = src >= 0 ? dx.row(b * time + src).data() : discard.data();
+          }
+          add_deinterleaved_taps<decltype(kernel)::value>(dcols.row(b * tout + o).data(), taps.data(), in, k);
+        }
+    });
+    return dx;
+  }
+
+  // Calls f(std::integral_constant<Index, K>) with K = the kernel size when it is one of the common ones,
+  // else K = 0 (meaning "use the runtime k"). With k known at compile time the compiler vectorises the
+  // channel/tap interleave below; measured ~5x faster than strided Eigen column copies at k = 3 and 4, which
+  // is ~15% of a 64-channel forward or backward.
+  template <class F>
+  void with_kernel(F&& f) const {
+    switch (cfg_.kernel) {
+      case 1: return f(std::integral_constant<Index, 1>{});
+      case 2: return f(std::integral_constant<Index, 2>{});
+      case 3: return f(std::integral_constant<Index, 3>{});
+      case 4: return f(std::integral_constant<Index, 4>{});
+      default: return f(std::integral_constant<Index, 0>{});
+    }
+  }
+
+  // One im2col row (channel-major, [in, k] row-major) from its k input rows: row[c*k + j] = taps[j][c].
+  template <Index K>
+  static void interleave_taps(T* row, const T* const* taps, Index in, Index k) {
+    const Index kk = K > 0 ? K : k;
+    for (Index c = 0; c < in; ++c)
+      for (Index j = 0; j < kk; ++j) row[c * kk + j] = taps[j][c];
+  }
+
+  // The adjoint: taps[j][c] += row[c*k + j]. The taps of one output row are distinct input rows, except
+  // that padding taps may share the discard row, which is never read.
+  template <Index K>
+  static void add_deinterleaved_taps(const T* row, T* const* taps, Index in, Index k) {
+    const Index kk = K > 0 ? K : k;
+    for (Index c = 0; c < in; ++c)
+      for (Index j = 0; j < kk; ++j) taps[j][c] += row[c * kk + j];
   }
 
   Conv1dConfig cfg_;
