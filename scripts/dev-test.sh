@@ -6,5 +6,7 @@ here=$(cd "$(dirname "$0")/.." && pwd)
 src=$1; shift
 out=${TMPDIR:-/tmp}/fcm-dev-$(basename "$src" .cpp)
 g++ -std=c++20 -O1 -g -Wall -Wextra -I"$here/include" -I/usr/include/eigen3 \
-  -DFCM_TEST_FIXTURES_DIR="\"$here/tests/parity/fixtures\"" "$src" -o "$out" -lCatch2WithMain
+  -DFCM_TEST_FIXTURES_DIR="\"$here/tests/parity/fixtures\"" \
+  -DFCM_TEST_DATA_DIR="\"$here/../shared/data\"" -DFCM_TEST_GOLDEN_DIR="\"$here/../shared/golden\"" \
+  "$src" -o "$out" -lCatch2WithMain
 "$out" "$@"

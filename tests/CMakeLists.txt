@@ -6,8 +6,14 @@ include(Catch)
 file(GLOB FCM_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cpp)
 add_executable(fcm_tests ${FCM_TEST_SOURCES} odr_second_tu.cpp)
 target_link_libraries(fcm_tests PRIVATE fcm::fcm fcm_build_flags Catch2::Catch2WithMain)
+# Real data and golden outputs live outside the project (../shared when run here and in CI); the environment
+# variables FCM_DATA_DIR / FCM_GOLDEN_DIR override these at run time (tests/support/paths.hpp).
+set(FCM_DATA_DIR "${PROJECT_SOURCE_DIR}/../shared/data" CACHE PATH "Motion data for the tests")
+set(FCM_GOLDEN_DIR "${PROJECT_SOURCE_DIR}/../shared/golden" CACHE PATH "Golden reference outputs for the tests")
 target_compile_definitions(fcm_tests PRIVATE
-  FCM_TEST_FIXTURES_DIR="${CMAKE_CURRENT_SOURCE_DIR}/parity/fixtures")
+  FCM_TEST_FIXTURES_DIR="${CMAKE_CURRENT_SOURCE_DIR}/parity/fixtures"
+  FCM_TEST_DATA_DIR="${FCM_DATA_DIR}"
+  FCM_TEST_GOLDEN_DIR="${FCM_GOLDEN_DIR}")
 catch_discover_tests(fcm_tests)
 
 # Packaging: install into a scratch prefix, then build a separate project that uses find_package(fcm).
