@@ -1,0 +1,383 @@
+// The HumanML3D 263-d representation against the golden data of shared/golden/humanml3d (made by running
+// the original HumanML3D code), the quaternion / 6D utilities, the Mean/Std normaliser, and the gradient of
+// the differentiable features -> joints map.
+#include <fcm/io/npy.hpp>
+#include <fcm/motion/features.hpp>
+#include <fcm/motion/quaternion.hpp>
+#include <fcm/motion/recover.hpp>
+#include <fcm/motion/skeleton.hpp>
+#include <fcm/testing/gradcheck.hpp>
+
+#include "support/paths.hpp"
+
+#include <catch2/catch.hpp>
+
+#include <cmath>
+#include <filesystem>
+#include <numbers>
+#include <set>
+#include <string>
+#include <vector>
+
+#include <unistd.h>
+
+namespace fm = fcm::motion;
+using fcm::Index;
+using fcm::Matrix;
+
+namespace {
+
+std::filesystem::path golden() { return fcm::test::golden_dir() / "humanml3d"; }
+
+// An N-d golden array as [d0, d1*...*dk], checking the expected N-d shape.
+Matrix<double> load_rows(const std::filesystem::path& path, const std::vector<Index>& want) {
+  INFO("golden file " << path.string());
+  const fcm::NpyArray<double> a = fcm::load_npy<double>(path);
+  REQUIRE(a.shape == want);
+  const Index rows = want.size() <= 1 ? 1 : want[0];  // a 1-d array is one row
+  const Index cols = rows == 0 ? 0 : a.numel() / rows;
+  Matrix<double> m(rows, cols);
+  std::copy(a.data.begin(), a.data.end(), m.data());
+  return m;
+}
+
+double max_abs_diff(const Matrix<double>& a, const Matrix<double>& b) {
+  REQUIRE(a.rows() == b.rows());
+  REQUIRE(a.cols() == b.cols());
+  return a.size() == 0 ? 0.0 : (a - b).cwiseAbs().maxCoeff();
+}
+
+// Per block: continuous dims within atol, contacts identical.
+void check_features(const std::string& clip, const Matrix<double>& got, const Matrix<double>& want, double atol) {
+  REQUIRE(got.rows() == want.rows());
+  REQUIRE(got.cols() == fm::kFeatureDim);
+  REQUIRE(want.cols() == fm::kFeatureDim);
+  for (const fm::FeatureBlock& blk : fm::kFeatureBlocks) {
+    const double err = max_abs_diff(got.middleCols(blk.offset, blk.size), want.middleCols(blk.offset, blk.size));
+    INFO(clip << " block " << blk.name << " [" << blk.offset << ", " << blk.offset + blk.size << ")");
+    if (blk.offset == fm::kContactsOffset) CHECK(err == 0.0);
+    else CHECK(err <= atol);
+  }
+}
+
+const std::vector<std::pair<std::string, Index>> kClips = {
+    {"dataset-2_walk-turn-left_normal_001", 68},
+    {"dataset-2_wave-right-hand_normal_001", 125},
+    {"dataset-1_run_normal_001", 16},
+    {"dataset-1_walk-back_normal_001", 21},
+};
+const std::string kDebugClip = "dataset-2_walk-turn-left_normal_001";
+
+Matrix<double> target_skeleton() { return load_rows(golden() / "target_skeleton.joints.npy", {22, 3}); }
+
+fm::Quat<double> random_unit_quat(fcm::Rng& rng) {
+  return fm::normalized(fm::Quat<double>(rng.normal(), rng.normal(), rng.normal(), rng.normal()));
+}
+fm::Vec3<double> random_vec(fcm::Rng& rng) { return fm::Vec3<double>(rng.normal(), rng.normal(), rng.normal()); }
+double qdist(const fm::Quat<double>& a, const fm::Quat<double>& b) {
+  return std::max({std::abs(a.w - b.w), std::abs(a.x - b.x), std::abs(a.y - b.y), std::abs(a.z - b.z)});
+}
+
+}  // namespace
+
+// ---------------------------------------------------------------------------------------------------------
+TEST_CASE("SMPL-22 skeleton data is self-consistent", "[motion]") {
+  // Every chain link is a parent -> child edge, and every non-root joint is reached exactly once.
+  std::set<int> reached;
+  for (const auto& ch : fm::kKinematicChains)
+    for (int k = 1; k < ch.size; ++k) {
+      CHECK(fm::kParents[static_cast<size_t>(ch[k])] == ch[k - 1]);
+      CHECK(reached.insert(ch[k]).second);
+    }
+  CHECK(reached.size() == 21);
+  CHECK(fm::kParents[0] == -1);
+  for (int j = 1; j < fm::kNumJoints; ++j) {
+    const auto& r = fm::kRawOffsets[static_cast<size_t>(j)];
+    CHECK(std::abs(r[0]) + std::abs(r[1]) + std::abs(r[2]) == 1.0);  // an axis unit vector
+  }
+  // Left joints along +X, right along -X (the character faces +Z).
+  CHECK(fm::kRawOffsets[1][0] == 1.0);
+  CHECK(fm::kRawOffsets[13][0] == 1.0);
+  CHECK(fm::kRawOffsets[2][0] == -1.0);
+  CHECK(fm::kRawOffsets[14][0] == -1.0);
+  CHECK(std::string(fm::kJointNames[fm::kLegJoint1]) == "right_knee");
+  CHECK(std::string(fm::kJointNames[fm::kLegJoint2]) == "right_ankle");
+  CHECK(std::string(fm::kJointNames[fm::kFootLeft[1]]) == "left_foot");
+  CHECK(fm::kFeatureBlocks.back().offset + fm::kFeatureBlocks.back().size == 263);
+}
+
+TEST_CASE("Quaternion identities", "[motion]") {
+  fcm::Rng rng(7);
+  for (int it = 0; it < 200; ++it) {
+    const auto a = random_unit_quat(rng), b = random_unit_quat(rng);
+    const auto v = random_vec(rng);
+    INFO("iteration " << it);
+    CHECK(qdist(a * fm::inverse(a), fm::Quat<double>::identity()) < 1e-14);
+    CHECK(qdist(a * fm::conjugate(a), fm::Quat<double>::identity()) < 1e-14);
+    // A non-unit quaternion's inverse is the true inverse.
+    const fm::Quat<double> s(2 * a.w, 2 * a.x, 2 * a.y, 2 * a.z);
+    CHECK(qdist(s * fm::inverse(s), fm::Quat<double>::identity()) < 1e-14);
+    // Rotation preserves norms and agrees with the matrix; the product is the composition.
+    CHECK(std::abs(fm::rotate(a, v).norm() - v.norm()) < 1e-13);
+    CHECK((fm::rotate(a, v) - fm::to_matrix(a) * v).norm() < 1e-13);
+    CHECK((fm::rotate(a * b, v) - fm::rotate(a, fm::rotate(b, v))).norm() < 1e-13);
+    CHECK((fm::to_matrix(a * b) - fm::to_matrix(a) * fm::to_matrix(b)).norm() < 1e-13);
+    CHECK((fm::rotate(fm::conjugate(a), fm::rotate(a, v)) - v).norm() < 1e-13);
+    // Matrix round trip (sign-canonical w >= 0) and orthonormality.
+    const fm::Mat3<double> m = fm::to_matrix(a);
+    CHECK((m * m.transpose() - fm::Mat3<double>::Identity()).norm() < 1e-14);
+    CHECK(std::abs(m.determinant() - 1.0) < 1e-14);
+    const auto back = fm::from_matrix(m);
+    CHECK(back.w >= 0);
+    CHECK(std::min(qdist(back, a), qdist(back, fm::Quat<double>(-a.w, -a.x, -a.y, -a.z))) < 1e-13);
+    // 6D: the first two columns, and Gram-Schmidt recovers the matrix, also from a scaled, sheared 6D.
+    const fm::Vec6<double> d = fm::to_cont6d(a);
+    CHECK(d(0) == m(0, 0));
+    CHECK(d(1) == m(1, 0));
+    CHECK(d(2) == m(2, 0));
+    CHECK(d(3) == m(0, 1));
+    CHECK(d(4) == m(1, 1));
+    CHECK(d(5) == m(2, 1));
+    CHECK((fm::cont6d_to_matrix(d) - m).norm() < 1e-14);
+    fm::Vec6<double> skew = d;
+    skew.head<3>() *= 3.0;
+    skew.tail<3>() = 0.5 * skew.tail<3>() + 0.7 * d.head<3>();  // add some of column 0 to column 1
+    CHECK((fm::cont6d_to_matrix(skew) - m).norm() < 1e-13);
+    // between(a, b) maps the direction of a onto that of b, with w >= 0.
+    const fm::Vec3<double> u = random_vec(rng), w = 2.5 * random_vec(rng);
+    const auto q = fm::between(u, w);
+    CHECK(q.w >= 0);
+    CHECK(std::abs(q.norm() - 1) < 1e-14);
+    CHECK((fm::rotate(q, u.normalized()) - w.normalized()).norm() < 1e-12);
+    // Axis-angle round trip and slerp end points / midpoint.
+    const auto rv = fm::to_rotation_vector(a);
+    CHECK(rv.norm() <= std::numbers::pi + 1e-12);
+    const auto a2 = fm::from_rotation_vector(rv);
+    CHECK(std::min(qdist(a2, a), qdist(a2, fm::Quat<double>(-a.w, -a.x, -a.y, -a.z))) < 1e-12);
+    const auto s0 = fm::slerp(a, b, 0.0), s1 = fm::slerp(a, b, 1.0), sh = fm::slerp(a, b, 0.5);
+    CHECK(qdist(s0, a) < 1e-12);
+    CHECK((fm::to_matrix(s1) - fm::to_matrix(b)).norm() < 1e-12);
+    // The midpoint is the half rotation: applying it twice from a gives b.
+    const auto half = fm::conjugate(a) * sh;
+    CHECK((fm::to_matrix(a * half * half) - fm::to_matrix(b)).norm() < 1e-12);
+  }
+  // Known values: a quarter turn about +Y takes +Z to +X; between of parallel vectors is the identity;
+  // between of opposite vectors is a half turn (NaN in the original, a valid rotation here).
+  const auto qy = fm::from_axis_angle<double>({0, 1, 0}, std::numbers::pi / 2);
+  CHECK((fm::rotate(qy, fm::Vec3<double>(0, 0, 1)) - fm::Vec3<double>(1, 0, 0)).norm() < 1e-15);
+  CHECK(qdist(fm::between<double>({1, 2, 3}, {2, 4, 6}), fm::Quat<double>::identity()) < 1e-15);
+  const auto flip = fm::between<double>({0, 0, -1}, {0, 0, 1});
+  CHECK((fm::rotate(flip, fm::Vec3<double>(0, 0, -1)) - fm::Vec3<double>(0, 0, 1)).norm() < 1e-15);
+  CHECK(std::isnan(fm::between<double>({0, 0, 0}, {0, 0, 1}).w));
+}
+
+TEST_CASE("The Gaussian filter is scipy's gaussian_filter1d(sigma, mode='nearest')", "[motion]") {
+  // A constant stays constant (weights sum to 1, edges replicated), also for T shorter than the kernel.
+  const Matrix<double> c = Matrix<double>::Constant(5, 3, 2.5);
+  CHECK((fm::gaussian_filter_nearest(c, 20.0) - c).cwiseAbs().maxCoeff() < 1e-14);
+  // A unit impulse in a long signal gives the normalised kernel; radius int(4 * 2 + 0.5) = 8.
+  Matrix<double> x = Matrix<double>::Zero(41, 1);
+  x(20, 0) = 1;
+  const Matrix<double> y = fm::gaussian_filter_nearest(x, 2.0);
+  double sum = 0;
+  for (int k = -8; k <= 8; ++k) sum += std::exp(-k * k / 8.0);
+  for (int k = -10; k <= 10; ++k) {
+    INFO("offset " << k);
+    CHECK(y(20 + k, 0) == Approx(std::abs(k) <= 8 ? std::exp(-k * k / 8.0) / sum : 0.0).margin(1e-16));
+  }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+TEST_CASE("joints_to_features reproduces HumanML3D's process_file on every golden clip", "[motion][golden]") {
+  const Matrix<double> target = target_skeleton();
+  for (const auto& [clip, frames] : kClips) {
+    INFO("clip " << clip);
+    const Matrix<double> joints = load_rows(golden() / (clip + ".joints.npy"), {frames, 22, 3});
+    const Matrix<double> want = load_rows(golden() / (clip + ".features.npy"), {frames - 1, 263});
+    const fm::MotionFeatures got = fm::process_motion(joints, target);
+    check_features(clip, got.features, want, 1e-4);
+    CHECK(got.scale == Approx(1.0).margin(1e-6));  // same rig as the target: README "Extra case"
+    // The templated float entry point gives the same features (float output rounding only).
+    const Matrix<float> f = fm::joints_to_features<float>(joints.cast<float>(), target.cast<float>());
+    CHECK(max_abs_diff(f.cast<double>(), want) <= 1e-4);
+
+    // recover_from_ric of our features reproduces the golden recovered joints, and our own G exactly.
+    const Matrix<double> rec_want = load_rows(golden() / (clip + ".recovered_joints.npy"), {frames - 1, 22, 3});
+    const Matrix<double> rec = fm::recover_from_ric(got.features);
+    CHECK(max_abs_diff(rec, rec_want) <= 1e-4);
+    CHECK(max_abs_diff(rec, got.global_positions.topRows(frames - 1)) <= 1e-12);
+    // And the golden features recover the golden joints (double arithmetic vs the original's float32).
+    CHECK(max_abs_diff(fm::recover_from_ric(want), rec_want) <= 1e-5);
+  }
+}
+
+TEST_CASE("Every intermediate stage matches the golden debug arrays", "[motion][golden]") {
+  const std::string p = kDebugClip + ".debug_";
+  const Index n = 68;
+  const Matrix<double> joints = load_rows(golden() / (kDebugClip + ".joints.npy"), {n, 22, 3});
+  const fm::MotionFeatures got = fm::process_motion(joints, target_skeleton());
+  auto check = [&](const std::string& name, const Matrix<double>& mine, const std::vector<Index>& shape,
+                   double tol = 1e-4) {
+    const Matrix<double> want = load_rows(golden() / (p + name + ".npy"), shape);
+    INFO("debug array " << name);
+    CHECK(max_abs_diff(mine, want) <= tol);
+  };
+  check("uniform_src_offsets", got.uniform_src_offsets, {22, 3});
+  check("uniform_quat_params", got.uniform_quat_params, {n, 22, 4});
+  check("uniform_positions", got.uniform_positions, {n, 22, 3});
+  check("floor_centred_positions", got.floor_centred_positions, {n, 22, 3});
+  check("forward_init", got.forward_init.transpose(), {3});
+  const fm::Quat<double> qi = got.root_quat_init;
+  check("root_quat_init", (Matrix<double>(1, 4) << qi.w, qi.x, qi.y, qi.z).finished(), {4});
+  check("global_positions", got.global_positions, {n, 22, 3});
+  check("forward_raw", got.forward_raw, {n, 3});
+  check("forward_smoothed_unnormalised", got.forward_smoothed_unnormalised, {n, 3});
+  // The filter itself, on the original's own unsmoothed input: scipy's gaussian_filter1d to rounding.
+  check("forward_smoothed_unnormalised",
+        fm::gaussian_filter_nearest(load_rows(golden() / (p + "forward_raw.npy"), {n, 3}), 20.0), {n, 3}, 1e-14);
+  check("quat_params", got.quat_params, {n, 22, 4});
+  check("r_rot", got.r_rot, {n, 4});
+  check("cont6d_params", got.cont6d_params, {n, 22, 6});
+  check("ric_positions", got.ric_positions, {n, 22, 3});
+  // r_rot[0] is forced to the identity; the target is this clip's frame 0, so the source offsets equal the
+  // target's.
+  CHECK(got.r_rot.row(0) == (Matrix<double>(1, 4) << 1, 0, 0, 0).finished());
+  CHECK(max_abs_diff(got.uniform_src_offsets, load_rows(golden() / "target_skeleton.offsets.npy", {22, 3})) <= 1e-6);
+  CHECK(max_abs_diff(fm::skeleton_offsets(target_skeleton()), load_rows(golden() / "target_skeleton.offsets.npy", {22, 3})) <= 1e-6);
+}
+
+TEST_CASE("A target skeleton of other proportions is imposed as the original does (extra case)", "[motion][golden]") {
+  const auto dir = golden() / "extra";
+  const std::string clip = "dataset-1_run_normal_001.target_yscaled";
+  const Matrix<double> target = load_rows(dir / "target_skeleton_yscaled.joints.npy", {22, 3});
+  CHECK(max_abs_diff(fm::skeleton_offsets(target), load_rows(dir / "target_skeleton_yscaled.offsets.npy", {22, 3})) <= 1e-6);
+  const Matrix<double> joints = load_rows(dir / (clip + ".joints.npy"), {16, 22, 3});
+  const fm::MotionFeatures got = fm::process_motion(joints, target);
+  CHECK(got.scale == Approx(1.0691).margin(1e-4));
+  check_features(clip, got.features, load_rows(dir / (clip + ".features.npy"), {15, 263}), 1e-4);
+  const Matrix<double> rec_want = load_rows(dir / (clip + ".recovered_joints.npy"), {15, 22, 3});
+  CHECK(max_abs_diff(fm::recover_from_ric(got.features), rec_want) <= 1e-4);
+  // The imposed bone lengths are the target's, on every frame.
+  const Matrix<double> off = fm::skeleton_offsets(target);
+  for (Index t = 0; t < got.uniform_positions.rows(); ++t)
+    for (int j = 1; j < fm::kNumJoints; ++j) {
+      const int par = fm::kParents[static_cast<size_t>(j)];
+      const double len = (got.uniform_positions.row(t).segment(3 * j, 3) - got.uniform_positions.row(t).segment(3 * par, 3)).norm();
+      CHECK(len == Approx(off.row(j).norm()).margin(1e-12));
+    }
+}
+
+TEST_CASE("Features do not depend on where the clip starts or which way it faces", "[motion]") {
+  // Steps B-D put every clip on the floor at the origin facing +Z, so a global yaw, an XZ shift and a
+  // vertical shift of the input change nothing.
+  const std::string clip = "dataset-1_run_normal_001";
+  const Matrix<double> joints = load_rows(golden() / (clip + ".joints.npy"), {16, 22, 3});
+  const Matrix<double> target = target_skeleton();
+  const auto q = fm::from_axis_angle<double>({0, 1, 0}, 2.1);
+  Matrix<double> moved(joints.rows(), joints.cols());
+  for (Index t = 0; t < joints.rows(); ++t)
+    for (int j = 0; j < fm::kNumJoints; ++j)
+      moved.row(t).segment(3 * j, 3) =
+          (fm::rotate(q, fm::Vec3<double>(joints.row(t).segment(3 * j, 3).transpose())) + fm::Vec3<double>(3.0, 0.4, -1.5)).transpose();
+  const Matrix<double> a = fm::joints_to_features(joints, target), b = fm::joints_to_features(moved, target);
+  CHECK(max_abs_diff(a.leftCols(fm::kContactsOffset), b.leftCols(fm::kContactsOffset)) < 1e-10);
+  CHECK(a.rightCols(4) == b.rightCols(4));
+}
+
+TEST_CASE("joints_to_features and recover_from_ric reject bad input with a clear message", "[motion]") {
+  const Matrix<double> target = Matrix<double>::Random(22, 3);
+  CHECK_THROWS_AS(fm::joints_to_features<double>(Matrix<double>::Zero(5, 65), target), fcm::ShapeError);
+  CHECK_THROWS_WITH(fm::joints_to_features<double>(Matrix<double>::Random(1, 66), target),
+                    Catch::Contains("joints must be [T, 66]") && Catch::Contains("T >= 2"));
+  CHECK_THROWS_WITH(fm::joints_to_features<double>(Matrix<double>::Random(4, 66), Matrix<double>::Random(21, 3)),
+                    Catch::Contains("target_skeleton") && Catch::Contains("[22, 3]"));
+  Matrix<double> bad = Matrix<double>::Random(4, 66);
+  bad(2, 7) = std::nan("");
+  CHECK_THROWS_WITH(fm::joints_to_features<double>(bad, target), Catch::Contains("[2, 7]") && Catch::Contains("not finite"));
+  // All joints at one point: every bone has zero length, the procedure is undefined.
+  CHECK_THROWS_WITH(fm::joints_to_features<double>(Matrix<double>::Ones(4, 66), target), Catch::Contains("not finite"));
+  CHECK_THROWS_AS(fm::recover_from_ric<double>(Matrix<double>::Zero(3, 262)), fcm::ShapeError);
+}
+
+// ---------------------------------------------------------------------------------------------------------
+TEST_CASE("Normalizer round-trips with HumanML3D's Mean/Std and names the file on bad statistics", "[motion]") {
+  const auto dir = fcm::test::data_dir() / "humanml3d";
+  const fm::Normalizer norm = fm::Normalizer::load(dir / "Mean.npy", dir / "Std.npy");
+  REQUIRE(norm.dim() == 263);
+  const Matrix<double> x = load_rows(golden() / (kDebugClip + ".features.npy"), {67, 263});
+  const Matrix<double> z = norm.normalise(x);
+  CHECK(max_abs_diff(norm.denormalise(z), x) < 1e-12);
+  CHECK((z(3, 10) * norm.stddev()(10) + norm.mean()(10)) == Approx(x(3, 10)).epsilon(1e-14));
+  const Matrix<float> zf = norm.normalise<float>(x.cast<float>());
+  CHECK(max_abs_diff(zf.cast<double>(), z) < 1e-4);
+  CHECK(max_abs_diff(norm.denormalise_backward<double>(Matrix<double>::Ones(2, 263)).row(1), norm.stddev()) == 0.0);
+  CHECK_THROWS_WITH(norm.normalise<double>(Matrix<double>::Zero(2, 259)), Catch::Contains("Normalizer.normalise") && Catch::Contains("263"));
+
+  const auto tmp = std::filesystem::temp_directory_path() / ("fcm_motion_norm_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(tmp);
+  Matrix<double> mean = norm.mean(), sd = norm.stddev();
+  fcm::save_npy(tmp / "short.npy", mean.leftCols(262).eval(), {262});
+  fcm::save_npy(tmp / "two_d.npy", mean, {1, 263});
+  sd(0, 17) = 0.0;
+  fcm::save_npy(tmp / "zero_std.npy", sd, {263});
+  CHECK_THROWS_AS(fm::Normalizer::load(tmp / "short.npy", dir / "Std.npy"), fcm::FormatError);
+  CHECK_THROWS_WITH(fm::Normalizer::load(tmp / "short.npy", dir / "Std.npy"),
+                    Catch::Contains("short.npy") && Catch::Contains("(262,)") && Catch::Contains("(263,)"));
+  CHECK_THROWS_WITH(fm::Normalizer::load(dir / "Mean.npy", tmp / "two_d.npy"),
+                    Catch::Contains("two_d.npy") && Catch::Contains("(1, 263)"));
+  CHECK_THROWS_WITH(fm::Normalizer::load(dir / "Mean.npy", tmp / "zero_std.npy"),
+                    Catch::Contains("zero_std.npy") && Catch::Contains("std[17]"));
+  CHECK_THROWS_AS(fm::Normalizer::load(dir / "Mean.npy", tmp / "missing.npy"), std::exception);
+  CHECK_THROWS_AS(fm::Normalizer(fcm::RowVector<double>::Zero(3), fcm::RowVector<double>::Zero(3)), std::invalid_argument);
+  std::filesystem::remove_all(tmp);
+}
+
+// ---------------------------------------------------------------------------------------------------------
+TEST_CASE("FeaturesToJoints equals recover_from_ric on real data, per sample of a padded batch", "[motion][golden]") {
+  // Two clips in one padded batch: the cumulative yaw and root sums must restart per sample.
+  const Matrix<double> a = load_rows(golden() / "dataset-1_run_normal_001.features.npy", {15, 263});
+  const Matrix<double> b = load_rows(golden() / "dataset-1_walk-back_normal_001.features.npy", {20, 263});
+  const fcm::Padding pad(20, {15, 20});
+  Matrix<double> x = Matrix<double>::Constant(40, 263, 7.0);  // padding rows hold junk on purpose
+  x.topRows(15) = a;
+  x.middleRows(20, 20) = b;
+  const fm::FeaturesToJoints<double> f2j;
+  const Matrix<double> y = f2j.forward(x, pad);
+  CHECK(max_abs_diff(y.topRows(15), fm::recover_from_ric(a)) < 1e-12);
+  CHECK(max_abs_diff(y.middleRows(20, 20), fm::recover_from_ric(b)) < 1e-12);
+  CHECK(y.middleRows(15, 5).cwiseAbs().maxCoeff() == 0.0);
+  const Matrix<double> want = load_rows(golden() / "dataset-1_walk-back_normal_001.recovered_joints.npy", {20, 22, 3});
+  CHECK(max_abs_diff(y.middleRows(20, 20), want) < 1e-5);
+  // Float: long sums are kept in double, so the float map stays at float rounding of the result.
+  const fm::FeaturesToJoints<float> f2jf;
+  CHECK(max_abs_diff(f2jf.forward(x.cast<float>(), pad).cast<double>(), y) < 1e-5);
+  CHECK_THROWS_AS(f2j.forward(x.leftCols(262), pad), fcm::ShapeError);
+  CHECK_THROWS_AS(f2j.forward(x.topRows(39), pad), fcm::ShapeError);
+}
+
+TEST_CASE("FeaturesToJoints passes the gradient checker", "[motion][gradcheck]") {
+  const fcm::Padding pad(5, {5, 3, 1});
+  Matrix<double> x = fcm::testing::random_matrix(pad.rows(), 263, 11, 0.7);
+  x.col(0) *= 0.5;  // yaw half-angles of moderate size
+  const fm::FeaturesToJoints<double> f2j;
+  fcm::testing::NoParameters none;
+  using Ctx = fm::FeaturesToJoints<double>::Context;
+  const auto rep = fcm::testing::check_gradients(
+      none, {x},
+      [&](const std::vector<Matrix<double>>& in) {
+        Ctx c;
+        Matrix<double> y = f2j.forward(in[0], pad, &c);
+        return std::pair<Matrix<double>, Ctx>(std::move(y), std::move(c));
+      },
+      [&](const Ctx& c, const Matrix<double>& dy) { return std::vector<Matrix<double>>{f2j.backward(c, dy)}; });
+  INFO(rep);
+  CHECK(rep.ok);
+  // Dims that do not reach the joints (6D, velocities, contacts) and padded rows get exactly zero.
+  Ctx c;
+  f2j.forward(x, pad, &c);
+  const Matrix<double> dx = f2j.backward(c, Matrix<double>::Ones(pad.rows(), 66));
+  CHECK(dx.rightCols(263 - 67).cwiseAbs().maxCoeff() == 0.0);
+  CHECK(dx.middleRows(8, 2).cwiseAbs().maxCoeff() == 0.0);
+  CHECK(dx.bottomRows(4).cwiseAbs().maxCoeff() == 0.0);
+  CHECK_THROWS_AS(f2j.backward(c, Matrix<double>::Ones(pad.rows(), 65)), fcm::ShapeError);
+}
