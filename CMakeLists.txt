@@ -18,6 +18,7 @@ find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 find_package(xtl REQUIRED)
 find_package(xtensor REQUIRED)
 find_package(nlohmann_json 3 REQUIRED)
+find_package(range-v3 REQUIRED)
 
 # The library: headers only, so an INTERFACE target carrying include paths, C++20 and dependencies.
 add_library(fcm INTERFACE)
@@ -26,7 +27,7 @@ target_include_directories(fcm INTERFACE
   $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}/include>
   $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
 target_compile_features(fcm INTERFACE cxx_std_20)
-target_link_libraries(fcm INTERFACE Eigen3::Eigen xtensor nlohmann_json::nlohmann_json)
+target_link_libraries(fcm INTERFACE Eigen3::Eigen xtensor nlohmann_json::nlohmann_json range-v3::range-v3)
 
 # Flags for this project's own binaries (never pushed onto consumers: arch flags are the consumer's choice,
 # and mixing them across translation units breaks the ODR of inline SIMD code).
