@@ -10,6 +10,8 @@ packages=(
   # the PyTorch peer of the parity tests and side-by-side benchmarks; OpenBLAS so torch does not fall back
   # to the reference BLAS that Debian installs by default
   python3-torch python3-numpy libopenblas0-pthread
+  # third-party checks of our outputs: Blender imports exported BVH; headless Chromium renders the viewer
+  blender chromium
 )
 
 missing=()
