@@ -1,0 +1,762 @@
+// BVH in and out: the parser on real-world quirks and every error path, forward kinematics against
+// hand-computed positions, the joint maps (Bandai golden joints, CMU sanity), resampling, and the exporter's
+// round trips (real clips, golden joints, a synthetic 450-degree circle walk), plus Blender's importer when
+// blender is installed.
+#include <fcm/io/npy.hpp>
+#include <fcm/motion/bvh.hpp>
+#include <fcm/motion/bvh_export.hpp>
+#include <fcm/motion/bvh_map.hpp>
+
+#include "support/paths.hpp"
+
+#include <catch2/catch.hpp>
+
+#include <Eigen/Geometry>
+
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <sstream>
+#include <string>
+#include <vector>
+
+namespace fs = std::filesystem;
+using Catch::Matchers::Contains;
+using fcm::FormatError;
+using fcm::Index;
+using fcm::Matrix;
+using namespace fcm::motion;
+
+namespace {
+
+struct TempDir {
+  fs::path path;
+  TempDir() {
+    static std::atomic<int> n{0};
+    path = fs::temp_directory_path() / ("fcm-bvh-test-" + std::to_string(::getpid()) + "-" + std::to_string(n++));
+    fs::remove_all(path);
+    fs::create_directories(path);
+  }
+  ~TempDir() {
+    std::error_code ec;
+    fs::remove_all(path, ec);
+  }
+  fs::path operator/(const std::string& name) const { return path / name; }
+  size_t entries() const { return static_cast<size_t>(std::distance(fs::directory_iterator(path), fs::directory_iterator())); }
+};
+
+void write_text(const fs::path& p, const std::string& s) {
+  std::ofstream f(p, std::ios::binary);
+  f << s;
+}
+
+std::string crlf(const std::string& s) {
+  std::string o;
+  for (char c : s) {
+    if (c == '\n') o += '\r';
+    o += c;
+  }
+  return o;
+}
+
+void report(const std::string& line) { std::cout << "[motion_bvh] " << line << "\n"; }
+
+std::string fmt(double v) {
+  char b[32];
+  std::snprintf(b, sizeof b, "%.3g", v);
+  return b;
+}
+
+Eigen::Vector3d at(const Matrix<double>& m, Index t, int j) { return m.block<1, 3>(t, 3 * j).transpose(); }
+
+// The golden <clip>.joints.npy as [T, 66].
+Matrix<double> golden_joints(const std::string& clip) {
+  const auto a = fcm::load_npy<double>(fcm::test::golden_dir() / "humanml3d" / (clip + ".joints.npy"));
+  REQUIRE(a.shape.size() == 3);
+  REQUIRE(a.shape[1] == 22);
+  REQUIRE(a.shape[2] == 3);
+  return Eigen::Map<const Matrix<double>>(a.data.data(), a.shape[0], 66);
+}
+
+fs::path bandai_bvh(const std::string& clip) {
+  return fcm::test::data_dir() / "bandai" / clip.substr(0, 9) / "data" / (clip + ".bvh");
+}
+
+// Exports, writes the text, parses it back and imports with the smpl22 preset at the same rate.
+Matrix<double> round_trip(const Matrix<double>& joints, const ExportOptions& opt, Bvh* parsed = nullptr) {
+  const std::string text = format_smpl22_bvh(joints, opt);
+  Bvh b = parse_bvh(text, "exported.bvh");
+  ImportOptions io;
+  io.target_fps = 0;
+  ImportedMotion m = import_smpl22(b, smpl22_joint_map(), io, "exported.bvh");
+  REQUIRE(m.fps == Approx(opt.fps));
+  if (parsed) *parsed = std::move(b);
+  return m.joints;
+}
+
+double max_bone_length_deviation(const Matrix<double>& j) {
+  double worst = 0;
+  for (int c = 1; c < kNumJoints; ++c) {
+    std::vector<double> l;
+    for (Index t = 0; t < j.rows(); ++t) l.push_back((at(j, t, c) - at(j, t, kParents[static_cast<size_t>(c)])).norm());
+    std::sort(l.begin(), l.end());
+    const double med = l.size() % 2 ? l[l.size() / 2] : 0.5 * (l[l.size() / 2 - 1] + l[l.size() / 2]);
+    for (double x : l) worst = std::max(worst, std::abs(x - med));
+  }
+  return worst;
+}
+
+const char* kGoldenClips[] = {"dataset-2_walk-turn-left_normal_001", "dataset-2_wave-right-hand_normal_001",
+                              "dataset-1_run_normal_001", "dataset-1_walk-back_normal_001"};
+
+// A small rig used by several tests: ROOT with 6 channels, a child with 3, an End Site.
+const char* kTinyBvh =
+    "HIERARCHY\n"
+    "ROOT Hips\n"
+    "{\n"
+    "  OFFSET 0 0 0\n"
+    "  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"
+    "  JOINT Spine\n"
+    "  {\n"
+    "    OFFSET 0 10 0\n"
+    "    CHANNELS 3 Zrotation Xrotation Yrotation\n"
+    "    End Site\n"
+    "    {\n"
+    "      OFFSET 0 5 0\n"
+    "    }\n"
+    "  }\n"
+    "}\n"
+    "MOTION\n"
+    "Frames: 2\n"
+    "Frame Time: 0.05\n"
+    "0 0 0 0 0 0 0 0 0\n"
+    "1 2 3 90 0 0 0 0 0\n";
+
+}  // namespace
+
+TEST_CASE("BVH parser reads CRLF, tabs, odd channel orders, child position channels, End Sites and the frame time", "[bvh]") {
+  const std::string text =
+      "\xEF\xBB\xBFHIERARCHY  \n"
+      "ROOT\tHips\n"
+      "{\n"
+      "\tOFFSET\t1.5   -2\t+3e-1\n"
+      "\tCHANNELS 6 Zrotation Xposition Yrotation Yposition Xrotation Zposition\n"
+      "\tJOINT Left Up Leg {\n"
+      "\t\tOFFSET 0.1 -0.2 0.3\n"
+      "\t\tCHANNELS 4 Yposition xrotation Zrotation Yrotation\n"
+      "\t\tEnd Site toe\n"
+      "\t\t{\n"
+      "\t\t\tOFFSET 0 0 1\n"
+      "\t\t}\n"
+      "\t}\n"
+      "\tJOINT Chest\n"
+      "\t{\n"
+      "\t\tOFFSET 0 1 0\n"
+      "\t}\n"
+      "}\n"
+      "MOTION\n"
+      "Frames:\t3\n"
+      "Frame Time:\t0.0333333\n"
+      "1 2 3 4 5 6   7 8 9 10\n"
+      "\n"
+      "\t11 12 13 14 15 16 17 18 19 20  \n"
+      "21 22 23 24 25 26 27 28 29 30\n"
+      "\n\n   \n";
+  for (const std::string& variant : {crlf(text), text}) {
+    const Bvh b = parse_bvh(variant, "quirks.bvh");
+    REQUIRE(b.joints.size() == 3);
+    CHECK(b.joints[0].name == "Hips");
+    CHECK(b.joints[1].name == "Left Up Leg");
+    CHECK(b.joints[2].name == "Chest");
+    CHECK(b.joints[0].parent == -1);
+    CHECK(b.joints[1].parent == 0);
+    CHECK(b.joints[2].parent == 0);
+    CHECK(b.joints[0].offset.isApprox(Eigen::Vector3d(1.5, -2, 0.3)));
+    CHECK(b.joints[0].channels == std::vector<BvhChannel>{BvhChannel::Zrotation, BvhChannel::Xposition, BvhChannel::Yrotation,
+                                                          BvhChannel::Yposition, BvhChannel::Xrotation, BvhChannel::Zposition});
+    CHECK(b.joints[1].channels == std::vector<BvhChannel>{BvhChannel::Yposition, BvhChannel::Xrotation, BvhChannel::Zrotation,
+                                                          BvhChannel::Yrotation});
+    CHECK(b.joints[2].channels.empty());
+    CHECK(b.joints[0].first_channel == 0);
+    CHECK(b.joints[1].first_channel == 6);
+    CHECK(b.joints[2].first_channel == 10);
+    REQUIRE(b.joints[1].end_site);
+    CHECK(*b.joints[1].end_site == Eigen::Vector3d(0, 0, 1));
+    CHECK_FALSE(b.joints[0].end_site);
+    CHECK(b.joints[1].line == 6);
+    CHECK(b.frame_time == 0.0333333);
+    CHECK(source_fps(b.frame_time) == 30.0);
+    REQUIRE(b.frames() == 3);
+    REQUIRE(b.channel_count() == 10);
+    for (Index f = 0; f < 3; ++f)
+      for (Index c = 0; c < 10; ++c) CHECK(b.motion(f, c) == static_cast<double>(10 * f + c + 1));
+  }
+  // Lone CR line ends (old Mac files) and "Frames :" / "Frame Time :" spacing.
+  std::string cr = kTinyBvh;
+  std::replace(cr.begin(), cr.end(), '\n', '\r');
+  const Bvh b = parse_bvh(cr, "cr.bvh");
+  CHECK(b.frames() == 2);
+  CHECK(b.motion(1, 3) == 90);
+  // A skeleton without channels has frames but no values.
+  const Bvh still = parse_bvh("HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\n}\nMOTION\nFrames: 2\nFrame Time: 0.1\n", "still.bvh");
+  CHECK(still.frames() == 2);
+  CHECK(still.channel_count() == 0);
+  CHECK(forward_kinematics(still).rows() == 2);
+  std::string spaced = kTinyBvh;
+  spaced.replace(spaced.find("Frames:"), 7, "Frames :");
+  spaced.replace(spaced.find("Frame Time:"), 11, "Frame  Time :");
+  CHECK(parse_bvh(spaced, "spaced.bvh").frame_time == 0.05);
+}
+
+TEST_CASE("BVH forward kinematics matches hand-computed positions", "[bvh]") {
+  SECTION("rotations compose intrinsically in the listed order; offsets rotate with the parent") {
+    // Frame 1: root at (1, 2, 3), Zrotation 90 -> the Spine offset (0, 10, 0) becomes (-10, 0, 0).
+    const Bvh b = parse_bvh(kTinyBvh, "tiny.bvh");
+    FkOptions o;
+    o.end_sites = true;
+    const Matrix<double> p = forward_kinematics(b, o);
+    REQUIRE(p.rows() == 2);
+    REQUIRE(p.cols() == 9);
+    CHECK((at(p, 0, 0) - Eigen::Vector3d(0, 0, 0)).norm() < 1e-12);
+    CHECK((at(p, 0, 1) - Eigen::Vector3d(0, 10, 0)).norm() < 1e-12);
+    CHECK((at(p, 0, 2) - Eigen::Vector3d(0, 15, 0)).norm() < 1e-12);
+    CHECK((at(p, 1, 0) - Eigen::Vector3d(1, 2, 3)).norm() < 1e-12);
+    CHECK((at(p, 1, 1) - Eigen::Vector3d(-9, 2, 3)).norm() < 1e-12);
+    CHECK((at(p, 1, 2) - Eigen::Vector3d(-14, 2, 3)).norm() < 1e-12);
+    CHECK(forward_kinematics(b).cols() == 6);
+  }
+  SECTION("Zrotation 90 then Xrotation 90 is Rz * Rx (intrinsic), not Rx * Rz") {
+    // Rz(90) Rx(90) (0, 0, 1) = Rz(90) (0, -1, 0) = (1, 0, 0); the extrinsic reading would give (0, -1, 0).
+    const std::string t =
+        "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 2 Zrotation Xrotation\nJOINT b\n{\nOFFSET 0 0 1\nCHANNELS 0\n}\n}\n"
+        "MOTION\nFrames: 1\nFrame Time: 0.1\n90 90\n";
+    const Matrix<double> p = forward_kinematics(parse_bvh(t, "order.bvh"));
+    CHECK((at(p, 0, 1) - Eigen::Vector3d(1, 0, 0)).norm() < 1e-12);
+  }
+  SECTION("a child's position channel replaces its OFFSET component (or adds to it on request)") {
+    // Joint b: OFFSET (1, 2, 3), channel Yposition = 7, under a root rotated Yrotation 90 at (10, 0, 0).
+    const std::string t =
+        "HIERARCHY\nROOT a\n{\nOFFSET 100 100 100\nCHANNELS 4 Xposition Yposition Zposition Yrotation\n"
+        "JOINT b\n{\nOFFSET 1 2 3\nCHANNELS 2 Yposition Xrotation\nEnd Site\n{\nOFFSET 0 0 1\n}\n}\n}\n"
+        "MOTION\nFrames: 1\nFrame Time: 0.1\n10 0 0 90 7 90\n";
+    const Bvh b = parse_bvh(t, "childpos.bvh");
+    FkOptions o;
+    o.end_sites = true;
+    const Matrix<double> p = forward_kinematics(b, o);
+    // Ry(90) (x, y, z) = (z, y, -x). Replace: t_b = (1, 7, 3) -> (3, 7, -1) + (10, 0, 0).
+    CHECK((at(p, 0, 0) - Eigen::Vector3d(10, 0, 0)).norm() < 1e-12);
+    CHECK((at(p, 0, 1) - Eigen::Vector3d(13, 7, -1)).norm() < 1e-12);
+    // Tip: G_b = Ry(90) Rx(90); Rx(90) (0, 0, 1) = (0, -1, 0); Ry(90) keeps it: (13, 6, -1).
+    CHECK((at(p, 0, 2) - Eigen::Vector3d(13, 6, -1)).norm() < 1e-12);
+    o.position_channels = PositionChannels::add_to_offset;
+    const Matrix<double> q = forward_kinematics(b, o);
+    // Add: root (110, 100, 100); t_b = (1, 9, 3) -> (3, 9, -1).
+    CHECK((at(q, 0, 0) - Eigen::Vector3d(110, 100, 100)).norm() < 1e-12);
+    CHECK((at(q, 0, 1) - Eigen::Vector3d(113, 109, 99)).norm() < 1e-12);
+  }
+}
+
+TEST_CASE("BVH parse errors name the file, the line and what was expected", "[bvh]") {
+  TempDir dir;
+  struct Case {
+    const char* what;
+    std::string text;
+    int line;
+    const char* message;
+  };
+  const std::string head = "HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\nCHANNELS 3 Xposition Yposition Zposition\n";
+  const std::string tail = "}\nMOTION\nFrames: 2\nFrame Time: 0.05\n";  // + two frames of 3 values
+  const std::string frames = "1 2 3\n4 5 6\n";
+  const std::vector<Case> cases = {
+      {"empty", "", 1, "empty file, expected 'HIERARCHY'"},
+      {"no HIERARCHY", "HIERARCH\nROOT a\n", 1, "expected 'HIERARCHY' at the start of the file, got 'HIERARCH'"},
+      {"no ROOT", "HIERARCHY\nJOINT a\n", 2, "expected 'ROOT' after 'HIERARCHY', got 'JOINT'"},
+      {"no name", "HIERARCHY\nROOT\n{\n", 2, "expected a joint name after ROOT"},
+      {"no '{'", head + "JOINT Spine\nOFFSET 0 1 0\n", 7, "expected '{' after JOINT name 'Spine', got 'OFFSET'"},
+      {"bad OFFSET", head + "JOINT Spine\n{\nOFFSET 0 x 0\n", 8, "expected 3 numbers after OFFSET of joint 'Spine', got 'x'"},
+      {"NaN OFFSET", head + "JOINT Spine\n{\nOFFSET 0 nan 0\n", 8, "non-finite value 'nan' in OFFSET of joint 'Spine'"},
+      {"unknown channel", "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 2 Xposition Wrotation\n", 5,
+       "unknown channel 'Wrotation' in joint 'a' (expected Xposition, Yposition, Zposition, Xrotation, Yrotation or Zrotation)"},
+      {"repeated channel", "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 2 Xrotation Xrotation\n", 5,
+       "channel 'Xrotation' listed twice in joint 'a'"},
+      {"channel count", "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS seven\n", 5,
+       "expected a channel count 0..6 after CHANNELS of joint 'a', got 'seven'"},
+      {"duplicate name", head + "JOINT Hips\n", 6, "duplicate joint name 'Hips' (first defined at line 2)"},
+      {"no OFFSET", head + "JOINT Spine\n{\nCHANNELS 0\n}\n", 9, "joint 'Spine' has no OFFSET (expected 'OFFSET x y z' before '}')"},
+      {"stray token", head + "SCALE 2\n", 6, "unexpected 'SCALE' in joint 'Hips' (expected OFFSET, CHANNELS, JOINT, End Site or '}')"},
+      {"End without Site", head + "End Tip\n", 6, "expected 'Site' after 'End', got 'Tip'"},
+      {"End Site without OFFSET", head + "End Site\n{\n}\n", 8, "the End Site of joint 'Hips' has no OFFSET"},
+      {"CHANNELS after a child", "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nJOINT b\n{\nOFFSET 0 1 0\n}\nCHANNELS 0\n", 9,
+       "CHANNELS of joint 'a' must come before its child joints"},
+      {"unclosed", head, 5, "unexpected end of file, joint 'Hips' (line 2) is not closed with '}'"},
+      {"second ROOT", head + "}\nROOT b\n", 7, "expected 'MOTION' after the hierarchy (one ROOT per file), got 'ROOT'"},
+      {"no Frames", head + "}\nMOTION\nFrame Time: 0.1\n", 8, "expected 'Frames:' after 'MOTION', got 'Frame Time:'"},
+      {"bad frame count", head + "}\nMOTION\nFrames: -2\n", 8, "expected a non-negative integer frame count after 'Frames:', got '-2'"},
+      {"missing frame count", head + "}\nMOTION\nFrames:\n2\n", 8, "expected the frame count after 'Frames:'"},
+      {"no Frame Time", head + "}\nMOTION\nFrames: 2\n1 2 3\n", 9, "expected 'Frame Time:' after the frame count, got '1 2 3'"},
+      {"zero frame time", head + "}\nMOTION\nFrames: 2\nFrame Time: 0\n", 9,
+       "expected a positive frame time in seconds after 'Frame Time:', got '0'"},
+      {"too few values", head + tail + "1 2 3\n4 5\n", 11, "frame 1 has 2 values, expected 3 (one per channel)"},
+      {"too many values", head + tail + "1 2 3 4\n4 5 6\n", 10, "frame 0 has 4 values, expected 3 (one per channel)"},
+      {"NaN value", head + tail + "1 2 3\n4 NaN 6\n", 11,
+       "non-finite value 'NaN' (NaN or infinity) in frame 1, value 1 (Yposition of joint 'Hips')"},
+      {"infinite value", head + tail + "1 2 -inf\n4 5 6\n", 10, "non-finite value '-inf' (NaN or infinity) in frame 0, value 2"},
+      {"not a number", head + tail + "1 2 3\n4 5 6.0.1\n", 11, "expected a number in frame 1, value 2 (Zposition of joint 'Hips'), got '6.0.1'"},
+      {"out of range", head + tail + "1 2 3\n4 5 1e999\n", 11, "value '1e999' out of range in frame 1, value 2"},
+      {"fewer frames", head + tail + "1 2 3\n\n", 11, "'Frames:' (line 8) declares 2 frames but the file has 1 frame lines"},
+      {"corrupt frame count", head + "}\nMOTION\nFrames: 99999999999\nFrame Time: 0.05\n1 2 3\n", 10,
+       "'Frames:' (line 8) declares 99999999999 frames but the file has 1 frame lines"},
+      {"more frames", head + tail + frames + "7 8 9\n", 12, "more frame lines than the 2 declared by 'Frames:' (line 8)"},
+      {"junk after frame time", head + "}\nMOTION\nFrames: 2\nFrame Time: 0.05 fps\n", 9, "unexpected 'fps' after the frame time"},
+  };
+  // The well-formed base parses.
+  CHECK(parse_bvh(head + tail + frames, "ok.bvh").frames() == 2);
+  for (const Case& c : cases) {
+    INFO(c.what);
+    const fs::path p = dir / "bad.bvh";
+    write_text(p, c.text);
+    try {
+      read_bvh(p);
+      FAIL("no FormatError for: " << c.what);
+    } catch (const FormatError& e) {
+      const std::string msg = e.what();
+      CHECK_THAT(msg, Contains("BVH '" + p.string() + "' line " + std::to_string(c.line) + ": "));
+      CHECK_THAT(msg, Contains(c.message));
+    }
+    // CRLF must not change the line numbers.
+    try {
+      parse_bvh(crlf(c.text), "crlf.bvh");
+      FAIL("no FormatError (CRLF) for: " << c.what);
+    } catch (const FormatError& e) {
+      CHECK_THAT(std::string(e.what()), Contains("BVH 'crlf.bvh' line " + std::to_string(c.line) + ": "));
+    }
+  }
+  CHECK_THROWS_AS(read_bvh(dir / "missing.bvh"), fcm::IoError);
+}
+
+TEST_CASE("BVH writer round-trips exactly, formats fixed decimals, and writes atomically", "[bvh]") {
+  TempDir dir;
+  Bvh b = parse_bvh(kTinyBvh, "tiny.bvh");
+  b.motion(1, 4) = 1.0 / 3.0;
+  b.motion(1, 5) = -1e-300;
+  b.joints[1].offset = Eigen::Vector3d(0.1, 10.000000000000002, -7e-5);
+  b.frame_time = 1.0 / 120.0;
+  const std::string text = format_bvh(b);
+  const Bvh r = parse_bvh(text, "rt.bvh");
+  REQUIRE(r.joints.size() == b.joints.size());
+  for (size_t j = 0; j < b.joints.size(); ++j) {
+    CHECK(r.joints[j].name == b.joints[j].name);
+    CHECK(r.joints[j].parent == b.joints[j].parent);
+    CHECK(r.joints[j].offset == b.joints[j].offset);
+    CHECK(r.joints[j].channels == b.joints[j].channels);
+    CHECK(r.joints[j].end_site == b.joints[j].end_site);
+  }
+  CHECK(r.frame_time == b.frame_time);
+  CHECK(r.motion == b.motion);
+  // One statement per line, as line-based readers (Blender's) require.
+  CHECK_THAT(text, Contains("\tJOINT Spine\n\t{\n\t\tOFFSET 0.1 10.000000000000002 -7e-05\n\t\tCHANNELS 3 Zrotation Xrotation Yrotation\n"));
+  CHECK_THAT(text, Contains("\t\tEnd Site\n\t\t{\n\t\t\tOFFSET 0 5 0\n\t\t}\n"));
+  CHECK_THAT(text, Contains("MOTION\nFrames: 2\nFrame Time: 0.008333333333333333\n"));
+  const std::string fixed = format_bvh(b, BvhWriteOptions{3});
+  CHECK_THAT(fixed, Contains("\n1.000 2.000 3.000 90.000 0.333 0.000 0.000 0.000 0.000\n"));  // never "-0.000"
+
+  // Joints need not be in depth-first order: the writer emits depth-first and permutes the columns.
+  Bvh shuffled;
+  shuffled.frame_time = 0.1;
+  shuffled.joints.resize(3);
+  shuffled.joints[0] = {"root", -1, Eigen::Vector3d(0, 0, 0), {BvhChannel::Yrotation}, 0, std::nullopt, 0};
+  shuffled.joints[1] = {"a", 0, Eigen::Vector3d(1, 0, 0), {BvhChannel::Xrotation}, 0, std::nullopt, 0};
+  shuffled.joints[2] = {"b", 0, Eigen::Vector3d(0, 1, 0), {BvhChannel::Zrotation}, 0, std::nullopt, 0};
+  shuffled.joints[0].first_channel = 2;  // columns: a, b, root
+  shuffled.joints[1].first_channel = 0;
+  shuffled.joints[2].first_channel = 1;
+  shuffled.motion.resize(1, 3);
+  shuffled.motion << 10, 20, 30;
+  const Bvh s = parse_bvh(format_bvh(shuffled), "s.bvh");
+  CHECK(s.motion(0, 0) == 30);
+  CHECK(s.motion(0, 1) == 10);
+  CHECK(s.motion(0, 2) == 20);
+  CHECK(forward_kinematics(s).isApprox(forward_kinematics(shuffled)));
+
+  const fs::path out = dir / "out.bvh";
+  write_bvh(out, b);
+  CHECK(read_bvh(out).motion == b.motion);
+  CHECK(dir.entries() == 1);
+  // Invalid content is rejected before anything is written: the old file stays, no temporary remains.
+  Bvh bad = b;
+  bad.motion(0, 2) = std::nan("");
+  CHECK_THROWS_WITH(write_bvh(out, bad), Contains("non-finite motion value at frame 0, column 2"));
+  bad = b;
+  bad.joints[1].name = "Hips";
+  CHECK_THROWS_WITH(write_bvh(out, bad), Contains("duplicate joint name"));
+  bad = b;
+  bad.motion.resize(2, 8);
+  CHECK_THROWS_WITH(write_bvh(out, bad), Contains("motion must be [frames, 9]"));
+  bad = b;
+  bad.joints[0].name = "two  spaces";
+  CHECK_THROWS_AS(write_bvh(out, bad), std::invalid_argument);
+  CHECK(read_bvh(out).motion == b.motion);
+  CHECK(dir.entries() == 1);
+  CHECK_THROWS_AS(write_bvh(dir / "no-such-dir" / "x.bvh", b), fcm::IoError);
+}
+
+TEST_CASE("Frame rates and resampling follow bvh_to_smpl22.py", "[bvh]") {
+  CHECK(source_fps(0.0333333) == 30.0);
+  CHECK(source_fps(0.0083333) == 120.0);
+  CHECK(source_fps(0.008333) == Approx(120.0048).epsilon(1e-6));  // outside the script's 1e-3 ...
+  CHECK(source_fps(0.008333, 0.01) == 120.0);                      // ... inside the cmu preset's 0.01
+  CHECK(source_fps(0.05) == 20.0);
+  CHECK_THROWS_AS(source_fps(0.0), std::invalid_argument);
+
+  Matrix<double> x(7, 2);
+  for (Index f = 0; f < 7; ++f) x.row(f) << static_cast<double>(f * f), static_cast<double>(-f);
+  const Matrix<double> y = resample_linear(x, 30, 20);  // N = floor(6 * 2 / 3) + 1 = 5, s = 0, 1.5, 3, 4.5, 6
+  REQUIRE(y.rows() == 5);
+  CHECK(y(0, 0) == 0);
+  CHECK(y(1, 0) == 0.5 * (1 + 4));
+  CHECK(y(2, 0) == 9);
+  CHECK(y(3, 0) == 0.5 * (16 + 25));
+  CHECK(y(4, 0) == 36);
+  CHECK(y(3, 1) == -4.5);
+  CHECK(resampled_frames(8, 30, 20) == 5);  // the last source frame is dropped when it falls between
+  CHECK(resampled_frames(343, 120, 20) == 58);
+  CHECK(resampled_frames(0, 30, 20) == 0);
+  CHECK(resample_linear(x, 20, 20) == x);
+  const Matrix<double> up = resample_linear(x, 20, 40);  // 13 frames, odd ones midpoints
+  REQUIRE(up.rows() == 13);
+  CHECK(up(1, 0) == 0.5);
+  CHECK(up(12, 0) == 36);
+  CHECK_THROWS_AS(resample_linear(x, 0, 20), std::invalid_argument);
+}
+
+TEST_CASE("Bandai BVH -> SMPL-22 with the bandai preset reproduces the golden <clip>.joints.npy", "[bvh][golden]") {
+  for (const char* clip : kGoldenClips) {
+    INFO(clip);
+    const ImportedMotion m = read_bvh_smpl22(bandai_bvh(clip), bandai_joint_map());
+    const Matrix<double> g = golden_joints(clip);
+    CHECK(m.source_fps == 30.0);
+    CHECK(m.fps == 20.0);
+    CHECK(m.naming == "bandai");
+    REQUIRE(m.joints.rows() == g.rows());
+    CHECK(m.joints.rows() == resampled_frames(m.source_frames, 30, 20));
+    const double diff = (m.joints - g).cwiseAbs().maxCoeff();
+    report(std::string("golden ") + clip + ": " + std::to_string(m.source_frames) + " frames @30 -> " +
+           std::to_string(m.joints.rows()) + " @20, max |ours - joints.npy| = " + fmt(diff) + " m");
+    CHECK(diff <= 1e-5);
+  }
+  // A map's unit scale and axis change apply to every joint: a Z-up, millimetre variant of the same map.
+  JointMap zup = bandai_joint_map();
+  zup.name = "bandai, Z up, mm";
+  zup.unit_scale = 10.0;  // cm -> mm
+  zup.axes << 1, 0, 0, 0, 0, -1, 0, 1, 0;  // Y up -> Z up: (x, y, z) -> (x, -z, y)
+  const ImportedMotion m = read_bvh_smpl22(bandai_bvh(kGoldenClips[2]), zup);
+  const Matrix<double> g = golden_joints(kGoldenClips[2]);
+  REQUIRE(m.joints.rows() == g.rows());
+  double worst = 0;
+  for (Index t = 0; t < g.rows(); ++t)
+    for (int j = 0; j < kNumJoints; ++j) {
+      const Eigen::Vector3d p = at(g, t, j) * 1000.0;
+      worst = std::max(worst, (at(m.joints, t, j) - Eigen::Vector3d(p.x(), -p.z(), p.y())).cwiseAbs().maxCoeff());
+    }
+  CHECK(worst < 1e-2);  // 1e-5 m in mm
+}
+
+TEST_CASE("CMU import: 20 fps frame count, metres, a plausible body with the feet on the floor", "[bvh][cmu]") {
+  const fs::path dir = fcm::test::data_dir() / "cmu" / "bvh";
+  struct Clip {
+    const char* file;
+    const char* naming;
+  };
+  for (const Clip& c : {Clip{"02_01.bvh", "cmu (LeftUpLeg/Spine1/LeftArm naming)"},
+                        Clip{"131_02.bvh", "cmu (LeftHip/Chest2/LeftShoulder naming)"}}) {
+    INFO(c.file);
+    const Bvh b = read_bvh(dir / c.file);
+    REQUIRE(b.joints.size() == 31);
+    const ImportedMotion m = import_smpl22(b, joint_map_preset("cmu"), {}, c.file);
+    CHECK(m.naming == c.naming);
+    CHECK(m.source_fps == 120.0);
+    CHECK(m.fps == 20.0);
+    CHECK(m.joints.rows() == (b.frames() - 1) / 6 + 1);
+    const Matrix<double>& j = m.joints;
+    auto mean_len = [&](int a, int p) {
+      double s = 0;
+      for (Index t = 0; t < j.rows(); ++t) s += (at(j, t, a) - at(j, t, p)).norm();
+      return s / static_cast<double>(j.rows());
+    };
+    // Thigh + shin is ~0.49 of the stature (anthropometric tables), and every SMPL bone has a length.
+    const double stature = (mean_len(4, 1) + mean_len(7, 4)) / 0.491;
+    double lowest = 1e9, head_above_feet = 0, left_cos = 0;
+    for (Index t = 0; t < j.rows(); ++t) {
+      double foot = 1e9;
+      for (int f : {7, 8, 10, 11}) foot = std::min(foot, j(t, 3 * f + 1));
+      lowest = std::min(lowest, foot);
+      head_above_feet = std::max(head_above_feet, j(t, 3 * 15 + 1) - foot);
+      Eigen::Vector3d fwd = at(j, t, 10) - at(j, t, 7) + at(j, t, 11) - at(j, t, 8);
+      fwd.y() = 0;
+      const Eigen::Vector3d left = Eigen::Vector3d::UnitY().cross(fwd);
+      const Eigen::Vector3d across = at(j, t, 1) - at(j, t, 2) + at(j, t, 16) - at(j, t, 17);
+      left_cos += left.dot(across) / (left.norm() * across.norm()) / static_cast<double>(j.rows());
+    }
+    report(std::string("cmu ") + c.file + ": " + std::to_string(b.frames()) + " frames @120 -> " + std::to_string(j.rows()) +
+           " @20; stature ~" + fmt(stature) + " m, head joint up to " + fmt(head_above_feet) + " m above the feet, lowest foot joint " +
+           fmt(lowest) + " m, cos(left, up x forward) " + fmt(left_cos));
+    CHECK(stature > 1.5);
+    CHECK(stature < 1.9);
+    CHECK(head_above_feet > 1.2);
+    CHECK(head_above_feet < 1.8);
+    CHECK(lowest > -0.05);
+    CHECK(lowest < 0.10);
+    CHECK(left_cos > 0.8);
+    for (int a = 1; a < kNumJoints; ++a) CHECK(mean_len(a, kParents[static_cast<size_t>(a)]) > 0.03);
+  }
+  const Bvh cmu = read_bvh(dir / "02_01.bvh");
+  CHECK_THROWS_WITH(import_smpl22(cmu, bandai_joint_map(), {}, "02_01.bvh"),
+                    Contains("BVH '02_01.bvh': joint map 'bandai' does not fit this skeleton; naming 'bandai' lacks 'UpperLeg_L'"));
+  CHECK_THROWS_WITH(joint_map_preset("mixamo"), Contains("expected 'bandai', 'cmu' or 'smpl22'"));
+}
+
+TEST_CASE("Euler angles from matrices in all six orders, continuous across frames", "[bvh][export]") {
+  const std::vector<std::array<int, 3>> orders = {{0, 1, 2}, {0, 2, 1}, {1, 0, 2}, {1, 2, 0}, {2, 0, 1}, {2, 1, 0}};
+  auto compose = [](const std::array<int, 3>& o, const Eigen::Vector3d& e) {
+    const double deg = 180.0 / 3.14159265358979323846;  // axis_rotation takes degrees, e is in radians
+    return Eigen::Matrix3d(axis_rotation(o[0], e[0] * deg) * axis_rotation(o[1], e[1] * deg) * axis_rotation(o[2], e[2] * deg));
+  };
+  double worst = 0;
+  for (const auto& o : orders) {
+    for (int n = 0; n < 200; ++n) {
+      Eigen::Vector3d e(std::sin(1.3 * n) * 3.0, std::cos(0.7 * n) * 1.5, std::sin(2.1 * n + 1) * 3.0);
+      if (n % 10 == 0) e[1] = (n % 20 ? 1 : -1) * 1.5707963267948966;  // gimbal lock
+      const Eigen::Matrix3d r = compose(o, e);
+      const Eigen::Vector3d a = euler_from_matrix(r, o);
+      CHECK(std::abs(a[1]) <= 1.5707963267948966 + 1e-12);
+      worst = std::max(worst, (compose(o, a) - r).cwiseAbs().maxCoeff());
+      const Eigen::Vector3d prev = e + Eigen::Vector3d(0.01, -0.01, 0.02) + Eigen::Vector3d(2, -4, 6) * 3.14159265358979323846;
+      const Eigen::Vector3d b = euler_from_matrix(r, o, &prev);
+      worst = std::max(worst, (compose(o, b) - r).cwiseAbs().maxCoeff());
+      if (n % 10) CHECK((b - prev).cwiseAbs().maxCoeff() < 0.05);  // picks the solution near the previous one
+    }
+  }
+  CHECK(worst < 1e-9);
+}
+
+TEST_CASE("Export round trip: Bandai clips at their own 30 fps come back within 1 mm", "[bvh][export]") {
+  for (const char* clip : {"dataset-2_walk-turn-left_normal_001", "dataset-2_wave-right-hand_normal_001"}) {
+    INFO(clip);
+    ImportOptions io;
+    io.target_fps = 0;
+    const ImportedMotion src = read_bvh_smpl22(bandai_bvh(clip), bandai_joint_map(), io);
+    REQUIRE(src.fps == 30.0);
+    ExportOptions opt;
+    opt.fps = 30;
+    Bvh parsed;
+    const Matrix<double> back = round_trip(src.joints, opt, &parsed);
+    const double err = (back - src.joints).cwiseAbs().maxCoeff();
+    report(std::string("export round trip ") + clip + " @30 fps (rigid bones): max error " + fmt(err) + " m");
+    CHECK(err < 1e-3);
+    CHECK(err < 1e-5);  // only the 6 written decimals remain
+    // The layout the brief asks for: root 6 channels (position + rotation), every other joint 3 rotations.
+    REQUIRE(parsed.joints.size() == 22);
+    CHECK(parsed.joints[0].name == "pelvis");
+    CHECK(parsed.joints[0].channels.size() == 6);
+    CHECK(parsed.joints[0].channels[3] == BvhChannel::Yrotation);
+    for (size_t k = 1; k < parsed.joints.size(); ++k) {
+      CHECK(parsed.joints[k].channels.size() == 3);
+      for (BvhChannel ch : parsed.joints[k].channels) CHECK(is_rotation(ch));
+    }
+    CHECK(parsed.frame_time == 1.0 / 30.0);
+  }
+}
+
+TEST_CASE("Export round trip of the golden 20 fps joints: bone translations make it exact", "[bvh][export][golden]") {
+  for (const char* clip : {"dataset-2_walk-turn-left_normal_001", "dataset-1_walk-back_normal_001"}) {
+    INFO(clip);
+    const Matrix<double> g = golden_joints(clip);
+    const double dev = max_bone_length_deviation(g);
+    ExportOptions opt;
+    const double err_rot = (round_trip(g, opt) - g).cwiseAbs().maxCoeff();
+    opt.bone_translations = true;
+    Bvh parsed;
+    const double err_exact = (round_trip(g, opt, &parsed) - g).cwiseAbs().maxCoeff();
+    report(std::string("export round trip ") + clip + " golden @20 fps: rotations only " + fmt(err_rot) +
+           " m (its interpolated frames change bone lengths by up to " + fmt(dev) + " m), with bone translations " + fmt(err_exact) + " m");
+    // Fixed bone lengths cannot follow the interpolated frames; the error is that length change, no more.
+    CHECK(err_rot <= dev + 5e-4);
+    CHECK(err_exact < 1e-3);
+    CHECK(err_exact < 1e-5);
+    for (const auto& j : parsed.joints) CHECK(j.channels.size() == 6);
+  }
+}
+
+namespace {
+
+// A synthetic walk around a circle, 450 degrees of turning, from a hand-made rig (not axis aligned, so the
+// exporter's rest pose differs from it) moved by local rotations: rigid by construction.
+Matrix<double> circle_walk(Index frames) {
+  const double off[22][3] = {{0, 0, 0},         {0.07, -0.08, 0.0},   {-0.07, -0.08, 0.0},  {0, 0.10, -0.02},
+                             {0.01, -0.38, 0.01}, {-0.01, -0.38, 0.01}, {0, 0.13, 0.01},      {0, -0.40, -0.03},
+                             {0, -0.40, -0.03},  {0, 0.06, 0.02},      {0.01, -0.06, 0.12},  {-0.01, -0.06, 0.12},
+                             {0, 0.21, -0.02},   {0.07, 0.12, 0.0},    {-0.07, 0.12, 0.0},   {0, 0.09, 0.05},
+                             {0.12, 0.02, -0.01}, {-0.12, 0.02, -0.01}, {0.02, -0.26, -0.01}, {-0.02, -0.26, -0.01},
+                             {0, -0.25, 0.02},   {0, -0.25, 0.02}};
+  Matrix<double> j(frames, 66);
+  const double pi = 3.14159265358979323846;
+  for (Index t = 0; t < frames; ++t) {
+    const double u = static_cast<double>(t) / static_cast<double>(frames - 1);
+    const double yaw = 2.5 * pi * u, phase = 8 * pi * u;
+    std::array<Eigen::Matrix3d, 22> local;
+    for (auto& m : local) m.setIdentity();
+    auto rx = [](double a) { return Eigen::AngleAxisd(a, Eigen::Vector3d::UnitX()).toRotationMatrix(); };
+    auto ry = [](double a) { return Eigen::AngleAxisd(a, Eigen::Vector3d::UnitY()).toRotationMatrix(); };
+    auto rz = [](double a) { return Eigen::AngleAxisd(a, Eigen::Vector3d::UnitZ()).toRotationMatrix(); };
+    local[0] = ry(yaw) * rx(0.08) * rz(0.03 * std::sin(phase));
+    local[1] = rx(-0.45 * std::sin(phase));
+    local[2] = rx(0.45 * std::sin(phase));
+    local[4] = rx(0.35 + 0.35 * std::sin(phase + 1));
+    local[5] = rx(0.35 - 0.35 * std::sin(phase + 1));
+    local[3] = ry(0.1 * std::sin(phase));
+    local[9] = ry(-0.15 * std::sin(phase)) * rz(0.05);
+    local[12] = rx(0.2);
+    local[16] = rz(0.3) * rx(0.4 * std::sin(phase));
+    local[17] = rz(-0.3) * rx(-0.4 * std::sin(phase));
+    local[18] = rx(-0.5 - 0.2 * std::sin(phase));
+    local[19] = rx(-0.5 + 0.2 * std::sin(phase));
+    std::array<Eigen::Matrix3d, 22> g;
+    std::array<Eigen::Vector3d, 22> p;
+    for (int k = 0; k < 22; ++k) {
+      const int par = kParents[static_cast<size_t>(k)];
+      if (par < 0) {
+        g[0] = local[0];
+        p[0] = Eigen::Vector3d(2.0 * std::sin(yaw), 0.92 + 0.02 * std::sin(2 * phase), 2.0 * std::cos(yaw));
+      } else {
+        p[static_cast<size_t>(k)] = p[static_cast<size_t>(par)] + g[static_cast<size_t>(par)] * Eigen::Vector3d(off[k][0], off[k][1], off[k][2]);
+        g[static_cast<size_t>(k)] = g[static_cast<size_t>(par)] * local[static_cast<size_t>(k)];
+      }
+      j.block<1, 3>(t, 3 * k) = p[static_cast<size_t>(k)].transpose();
+    }
+  }
+  return j;
+}
+
+}  // namespace
+
+TEST_CASE("Export: a synthetic walk in a circle turning 450 degrees round-trips and keeps a continuous yaw", "[bvh][export]") {
+  const Matrix<double> j = circle_walk(100);
+  for (const char* order : {"YXZ", "ZXY"}) {
+    INFO(order);
+    ExportOptions opt;
+    opt.root_order = order;
+    Bvh parsed;
+    const double err = (round_trip(j, opt, &parsed) - j).cwiseAbs().maxCoeff();
+    report(std::string("export round trip synthetic 450-degree circle walk (root ") + order + "): max error " + fmt(err) + " m");
+    CHECK(err < 1e-3);
+    CHECK(err < 1e-5);
+    // Every angle channel of every joint moves by less than 30 degrees per frame (no 360-degree wraps).
+    double worst_step = 0;
+    for (Index t = 1; t < parsed.frames(); ++t)
+      for (size_t k = 0; k < parsed.joints.size(); ++k)
+        for (size_t c = 0; c < parsed.joints[k].channels.size(); ++c)
+          if (is_rotation(parsed.joints[k].channels[c])) {
+            const Index col = parsed.joints[k].first_channel + static_cast<Index>(c);
+            worst_step = std::max(worst_step, std::abs(parsed.motion(t, col) - parsed.motion(t - 1, col)));
+          }
+    CHECK(worst_step < 30.0);
+    if (std::string(order) == "YXZ") {
+      // The root's yaw channel is the turn plus a constant: it runs through 450 degrees without a jump.
+      const Index yaw = parsed.joints[0].first_channel + 3;
+      CHECK(std::abs(parsed.motion(parsed.frames() - 1, yaw) - parsed.motion(0, yaw)) == Approx(450.0).margin(1e-3));
+    }
+  }
+  // Median and first-frame rest lengths agree on a rigid body.
+  ExportOptions first;
+  first.rest = RestLengths::first_frame;
+  CHECK((round_trip(j, first) - j).cwiseAbs().maxCoeff() < 1e-5);
+}
+
+TEST_CASE("Export rejects bad input and writes nothing", "[bvh][export]") {
+  TempDir dir;
+  const Matrix<double> j = circle_walk(5);
+  CHECK_THROWS_AS(smpl22_to_bvh(Matrix<double>(5, 65)), fcm::ShapeError);
+  CHECK_THROWS_AS(smpl22_to_bvh(Matrix<double>(0, 66)), fcm::ShapeError);
+  Matrix<double> nan = j;
+  nan(3, 7) = std::nan("");
+  CHECK_THROWS_WITH(smpl22_to_bvh(nan), Contains("non-finite joint coordinate at frame 3, joint 2"));
+  ExportOptions bad;
+  bad.joint_order = "XXY";
+  CHECK_THROWS_WITH(smpl22_to_bvh(j, bad), Contains("joint_order: expected a permutation of \"XYZ\", got \"XXY\""));
+  bad = ExportOptions{};
+  bad.fps = 0;
+  CHECK_THROWS_AS(smpl22_to_bvh(j, bad), std::invalid_argument);
+  CHECK_THROWS_AS(write_smpl22_bvh(dir / "x.bvh", nan), std::invalid_argument);
+  CHECK(dir.entries() == 0);
+  write_smpl22_bvh(dir / "x.bvh", j);
+  CHECK(read_bvh(dir / "x.bvh").frames() == 5);
+  CHECK(dir.entries() == 1);
+}
+
+// Blender is an optional peer (Debian package `blender`, ~190 MB with blender-data). Without it this case
+// reports "SKIPPED: blender is not installed" (a Catch2 WARN) and returns; ctest can list it as skipped with
+// SKIP_REGULAR_EXPRESSION "SKIPPED: blender is not installed". One Blender run imports three files:
+//   * our export of the synthetic circle walk (root 6 channels, the rest 3 rotations),
+//   * our exact-mode export of golden joints (position channels on every joint),
+//   * a Bandai BVH as shipped (6 channels on every joint, Hips' OFFSET overridden by its channels),
+// so it checks both the exporter and our FK's reading of position channels against an independent reader.
+TEST_CASE("Blender's BVH importer places every joint where our FK does (SKIPPED when blender is not installed)", "[bvh][blender]") {
+  if (std::system("command -v blender > /dev/null 2>&1") != 0) {
+    WARN("SKIPPED: blender is not installed (Debian package 'blender'); tests/blender/import_bvh.py was not run");
+    return;
+  }
+  TempDir dir;
+  const fs::path script = fs::path(FCM_TEST_FIXTURES_DIR).parent_path().parent_path() / "blender" / "import_bvh.py";
+  REQUIRE(fs::exists(script));
+  ExportOptions exact;
+  exact.bone_translations = true;
+  write_smpl22_bvh(dir / "circle.bvh", circle_walk(40));
+  write_smpl22_bvh(dir / "golden_exact.bvh", golden_joints("dataset-1_walk-back_normal_001"), exact);
+  const std::vector<std::pair<std::string, fs::path>> inputs = {
+      {"our export of a synthetic circle walk", dir / "circle.bvh"},
+      {"our exact-mode export of golden joints", dir / "golden_exact.bvh"},
+      {"a Bandai BVH as shipped", bandai_bvh("dataset-1_run_normal_001")}};
+  std::string cmd = "blender -b --factory-startup --python-exit-code 1 --python '" + script.string() + "' --";
+  for (size_t k = 0; k < inputs.size(); ++k)
+    cmd += " '" + inputs[k].second.string() + "' '" + (dir / ("blender" + std::to_string(k) + ".npy")).string() + "'";
+  cmd += " > '" + (dir / "blender.log").string() + "' 2>&1";
+  const int rc = std::system(cmd.c_str());
+  std::ifstream logf(dir / "blender.log");
+  const std::string log((std::istreambuf_iterator<char>(logf)), std::istreambuf_iterator<char>());
+  INFO("blender output:\n" << log);
+  REQUIRE(rc == 0);
+  for (size_t k = 0; k < inputs.size(); ++k) {
+    INFO(inputs[k].first);
+    const fs::path out = dir / ("blender" + std::to_string(k) + ".npy");
+    const auto a = fcm::load_npy<double>(out);
+    std::ifstream names_file(out.string() + ".names.txt");
+    std::vector<std::string> names;
+    for (std::string n; std::getline(names_file, n);)
+      if (!n.empty()) names.push_back(n);
+    const Bvh b = read_bvh(inputs[k].second);
+    const Matrix<double> ours = forward_kinematics(b);
+    const Index nb = static_cast<Index>(names.size());
+    REQUIRE(a.shape == std::vector<Index>{b.frames(), nb, 3});
+    REQUIRE(names.size() == b.joints.size());
+    double worst = 0, extent = 0;
+    for (Index n = 0; n < nb; ++n) {
+      const int idx = b.find(names[static_cast<size_t>(n)]);
+      REQUIRE(idx >= 0);
+      for (Index f = 0; f < b.frames(); ++f)
+        for (int x = 0; x < 3; ++x) {
+          worst = std::max(worst, std::abs(a.data[static_cast<size_t>((f * nb + n) * 3 + x)] - ours(f, 3 * idx + x)));
+          extent = std::max(extent, std::abs(ours(f, 3 * idx + x)));
+        }
+    }
+    report("blender import of " + inputs[k].first + ": max |blender - ours| = " + fmt(worst) + " (BVH units; coordinates up to " +
+           fmt(extent) + ")");
+    CHECK(worst < 1e-6 * std::max(1.0, extent) * 10);  // Blender works in float32
+  }
+}
