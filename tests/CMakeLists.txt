@@ -14,7 +14,8 @@ target_compile_definitions(fcm_tests PRIVATE
   FCM_TEST_FIXTURES_DIR="${CMAKE_CURRENT_SOURCE_DIR}/parity/fixtures"
   FCM_TEST_DATA_DIR="${FCM_DATA_DIR}"
   FCM_TEST_GOLDEN_DIR="${FCM_GOLDEN_DIR}")
-catch_discover_tests(fcm_tests)
+# A Catch2 case that cannot run here (Blender missing) says SKIPPED, and ctest reports it as skipped.
+catch_discover_tests(fcm_tests PROPERTIES SKIP_REGULAR_EXPRESSION "SKIPPED: ")
 
 # Packaging: install into a scratch prefix, then build a separate project that uses find_package(fcm).
 add_test(NAME package_consumer
