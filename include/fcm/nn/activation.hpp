@@ -18,13 +18,26 @@ class Gelu {
   };
   explicit Gelu(GeluForm form = GeluForm::Tanh) : form_(form) {}
 
+  // The tanh form is written as whole-array expressions so Eigen vectorises tanh (a per-element lambda
+  // calling std::tanh ran ~10x slower at [196, 2048]); std::erf has no vectorised form in Eigen's core.
   Matrix<T> forward(const Matrix<T>& x, Context* ctx = nullptr) const {
     if (ctx) ctx->x = x;
-    return x.unaryExpr([this](T v) { return value(v); });
+    if (form_ == GeluForm::Erf) return x.unaryExpr([](T v) { return T(0.5) * v * (T(1) + std::erf(v * T(kInvSqrt2))); });
+    const auto a = x.array();
+    return (T(0.5) * a * (T(1) + (T(kSqrt2OverPi) * (a + T(0.044715) * a.cube())).tanh())).matrix();
   }
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dy) const {
     require_shape("Gelu.backward gradient", dy.rows(), dy.cols(), ctx.x.rows(), ctx.x.cols());
-    return ctx.x.binaryExpr(dy, [this](T v, T g) { return g * derivative(v); });
+    if (form_ == GeluForm::Erf) {
+      return ctx.x.binaryExpr(dy, [](T v, T g) {
+        return g * (T(0.5) * (T(1) + std::erf(v * T(kInvSqrt2))) + v * T(kInvSqrt2Pi) * std::exp(T(-0.5) * v * v));
+      });
+    }
+    const auto a = ctx.x.array();
+    const Eigen::Array<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> th =
+        (T(kSqrt2OverPi) * (a + T(0.044715) * a.cube())).tanh();
+    const auto du = T(kSqrt2OverPi) * (T(1) + T(3 * 0.044715) * a.square());
+    return (dy.array() * (T(0.5) * (T(1) + th) + T(0.5) * a * (T(1) - th.square()) * du)).matrix();
   }
   template <class F>
   void visit_parameters(F&&, const std::string& = "") {}
@@ -35,19 +48,6 @@ class Gelu {
   static constexpr double kInvSqrt2 = 0.7071067811865476;
   static constexpr double kInvSqrt2Pi = 0.3989422804014327;
 
-  T value(T x) const {
-    if (form_ == GeluForm::Erf) return T(0.5) * x * (T(1) + std::erf(x * T(kInvSqrt2)));
-    const T u = T(kSqrt2OverPi) * (x + T(0.044715) * x * x * x);
-    return T(0.5) * x * (T(1) + std::tanh(u));
-  }
-  T derivative(T x) const {
-    if (form_ == GeluForm::Erf)
-      return T(0.5) * (T(1) + std::erf(x * T(kInvSqrt2))) + x * T(kInvSqrt2Pi) * std::exp(T(-0.5) * x * x);
-    const T u = T(kSqrt2OverPi) * (x + T(0.044715) * x * x * x);
-    const T th = std::tanh(u);
-    const T du = T(kSqrt2OverPi) * (T(1) + T(3 * 0.044715) * x * x);
-    return T(0.5) * (T(1) + th) + T(0.5) * x * (T(1) - th * th) * du;
-  }
   GeluForm form_;
 };
 
@@ -62,16 +62,15 @@ class Silu {
   };
   Silu() = default;
   explicit Silu(SiluConfig) {}
+  // Whole-array expressions so Eigen vectorises exp.
   Matrix<T> forward(const Matrix<T>& x, Context* ctx = nullptr) const {
     if (ctx) ctx->x = x;
-    return x.unaryExpr([](T v) { return v / (T(1) + std::exp(-v)); });
+    return (x.array() / (T(1) + (-x.array()).exp())).matrix();
   }
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dy) const {
     require_shape("Silu.backward gradient", dy.rows(), dy.cols(), ctx.x.rows(), ctx.x.cols());
-    return ctx.x.binaryExpr(dy, [](T v, T g) {
-      const T s = T(1) / (T(1) + std::exp(-v));
-      return g * s * (T(1) + v * (T(1) - s));
-    });
+    const Eigen::Array<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> s = T(1) / (T(1) + (-ctx.x.array()).exp());
+    return (dy.array() * s * (T(1) + ctx.x.array() * (T(1) - s))).matrix();
   }
   template <class F>
   void visit_parameters(F&&, const std::string& = "") {}

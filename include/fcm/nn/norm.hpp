@@ -58,17 +58,18 @@ class LayerNorm {
   // dx = rstd * (g - mean(g) - xhat * mean(g * xhat)), g = dy * gamma
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dy) {
     require_shape("LayerNorm.backward gradient", dy.rows(), dy.cols(), ctx.xhat.rows(), cfg_.dim);
-    Matrix<T> g = dy;
-    if (cfg_.affine) {
-      weight_.grad.row(0) += (dy.array() * ctx.xhat.array()).colwise().sum().matrix();
-      bias_.grad.row(0) += dy.colwise().sum();
-      g.array().rowwise() *= weight_.value.row(0).array();
-    }
-    Matrix<T> dx(dy.rows(), dy.cols());
+    Matrix<T> dx(dy.rows(), dy.cols());  // holds g = dy * gamma first, row by row (see RmsNorm::backward)
     for (Index i = 0; i < dy.rows(); ++i) {
-      const T mg = g.row(i).mean();
-      const T mgx = (g.row(i).array() * ctx.xhat.row(i).array()).mean();
-      dx.row(i) = ctx.rstd(i, 0) * (g.row(i).array() - mg - ctx.xhat.row(i).array() * mgx);
+      if (cfg_.affine) {
+        weight_.grad.row(0).array() += dy.row(i).array() * ctx.xhat.row(i).array();
+        bias_.grad.row(0) += dy.row(i);
+        dx.row(i).array() = dy.row(i).array() * weight_.value.row(0).array();
+      } else {
+        dx.row(i) = dy.row(i);
+      }
+      const T mg = dx.row(i).mean();
+      const T mgx = (dx.row(i).array() * ctx.xhat.row(i).array()).mean();
+      dx.row(i).array() = ctx.rstd(i, 0) * (dx.row(i).array() - mg - ctx.xhat.row(i).array() * mgx);
     }
     return dx;
   }
@@ -124,17 +125,19 @@ class RmsNorm {
   // dx = r * g - x * r^3 * mean(g * x), g = dy * w
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dy) {
     require_shape("RmsNorm.backward gradient", dy.rows(), dy.cols(), ctx.x.rows(), cfg_.dim);
-    Matrix<T> g = dy;
-    if (cfg_.affine) {
-      weight_.grad.row(0) +=
-          (dy.array() * (ctx.x.array().colwise() * ctx.rrms.col(0).array())).colwise().sum().matrix();
-      g.array().rowwise() *= weight_.value.row(0).array();
-    }
+    // Row by row: a column-wise reduction over a row-major expression walks memory with a stride and was
+    // ~15x slower than the forward.
     Matrix<T> dx(dy.rows(), dy.cols());
     for (Index i = 0; i < dy.rows(); ++i) {
       const T r = ctx.rrms(i, 0);
-      const T mgx = (g.row(i).array() * ctx.x.row(i).array()).mean();
-      dx.row(i) = r * g.row(i).array() - ctx.x.row(i).array() * (r * r * r * mgx);
+      if (cfg_.affine) {
+        weight_.grad.row(0).array() += dy.row(i).array() * ctx.x.row(i).array() * r;
+        dx.row(i).array() = dy.row(i).array() * weight_.value.row(0).array();
+      } else {
+        dx.row(i) = dy.row(i);
+      }
+      const T mgx = (dx.row(i).array() * ctx.x.row(i).array()).mean();
+      dx.row(i).array() = r * dx.row(i).array() - ctx.x.row(i).array() * (r * r * r * mgx);
     }
     return dx;
   }
