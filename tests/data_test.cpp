@@ -30,6 +30,7 @@ using fcm::Index;
 using fcm::Matrix;
 using fcm::Rng;
 using fcm::RowVector;
+using fcm::motion::Normalizer;  // the representation's; the Batcher takes it
 using namespace fcm::data;
 
 namespace {
@@ -323,34 +324,6 @@ TEST_CASE("HumanML3D: the evaluator's token wrapping (sos/eos/unk to 22)", "[dat
   CHECK(l.tokens[21].str() == "eos/OTHER");
 }
 
-TEST_CASE("Normalizer: the real HumanML3D statistics load, round-trip, and bad statistics are rejected", "[data][humanml3d]") {
-  const fs::path h = fcm::test::data_dir() / "humanml3d";
-  const Normalizer n = Normalizer::load(h / "Mean.npy", h / "Std.npy");
-  REQUIRE(n.dim() == 263);
-  CHECK(n.std.minCoeff() > 0.0f);
-  Rng rng(4);
-  const Matrix<float> x = random_motion(10, rng);
-  const Matrix<float> z = n.normalized(x);
-  CHECK(std::abs(z(2, 7) - (x(2, 7) - n.mean(7)) / n.std(7)) < 1e-5f);
-  CHECK((n.denormalized(z) - x).cwiseAbs().maxCoeff() < 1e-4f);
-  // The evaluator's statistics are float64 files; they load into the same type.
-  CHECK(Normalizer::load(h / "evaluator_t2m_mean.npy", h / "evaluator_t2m_std.npy").dim() == 263);
-
-  const Normalizer b = n.with_feature_bias(5.0f);
-  CHECK(b.std(0) == n.std(0) / 5.0f);
-  CHECK(b.std(262) == n.std(262) / 5.0f);
-  CHECK(b.std(4) == n.std(4));
-  CHECK(b.std(258) == n.std(258));
-
-  TempDir t;
-  RowVector<float> bad = n.std;
-  bad(9) = 0.0f;
-  fcm::save_npy(t / "zero.npy", bad, {263});
-  CHECK_THAT(message_of<FormatError>([&] { (void)Normalizer::load(h / "Mean.npy", t / "zero.npy"); }), Contains("std[9]"));
-  fcm::save_npy(t / "short.npy", n.std.head(262).eval(), {262});
-  CHECK_THAT(message_of<FormatError>([&] { (void)Normalizer::load(h / "Mean.npy", t / "short.npy"); }), Contains("short.npy") && Contains("[262]"));
-}
-
 // ---------------------------------------------------------------------------------------------------
 // Cropping and batching
 
@@ -384,12 +357,12 @@ TEST_CASE("Batcher: padded [B*T, 263] batches, normalised real rows, zero paddin
   Hml3dFolder f;
   HumanML3DDataset ds(f.dir.path, "train");
   Rng srng(21);
-  RowVector<float> mean(263), std_(263);
+  RowVector<double> mean(263), std_(263);
   for (Index j = 0; j < 263; ++j) {
-    mean(j) = static_cast<float>(srng.normal());
-    std_(j) = static_cast<float>(srng.uniform(0.5, 2.0));
+    mean(j) = srng.normal();
+    std_(j) = srng.uniform(0.5, 2.0);
   }
-  const Normalizer norm = Normalizer::from(mean, std_);
+  const Normalizer norm(mean, std_);
   BatchConfig cfg;
   cfg.batch_size = 4;
   Batcher<HumanML3DDataset> batcher(ds, cfg, &norm);
@@ -429,9 +402,7 @@ TEST_CASE("Batcher: padded [B*T, 263] batches, normalised real rows, zero paddin
   CHECK(p.padding.time == 196);
   CHECK(p.motion.rows() == B * 196);
 
-  RowVector<float> small(10);
-  small.setOnes();
-  const Normalizer wrong = Normalizer::from(small, small);
+  const Normalizer wrong(RowVector<double>::Ones(10), RowVector<double>::Ones(10));
   CHECK_THROWS_AS(Batcher<HumanML3DDataset>(ds, cfg, &wrong), fcm::ShapeError);
 }
 

@@ -1,5 +1,6 @@
 // The HumanML3D 263-d representation against the golden data of shared/golden/humanml3d (made by running
-// the original HumanML3D code), the quaternion / 6D utilities, the Mean/Std normaliser, and the gradient of
+// the original HumanML3D code), the quaternion / 6D utilities, the Mean/Std normaliser (the one the data
+// pipelines use: its load, feat_bias and in-place forms are tested here), and the gradient of
 // the differentiable features -> joints map.
 #include <fcm/io/npy.hpp>
 #include <fcm/motion/features.hpp>
@@ -14,6 +15,7 @@
 
 #include <cmath>
 #include <filesystem>
+#include <limits>
 #include <numbers>
 #include <set>
 #include <string>
@@ -304,32 +306,92 @@ TEST_CASE("Normalizer round-trips with HumanML3D's Mean/Std and names the file o
   const auto dir = fcm::test::data_dir() / "humanml3d";
   const fm::Normalizer norm = fm::Normalizer::load(dir / "Mean.npy", dir / "Std.npy");
   REQUIRE(norm.dim() == 263);
+  CHECK(norm.stddev().minCoeff() > 0.0);
   const Matrix<double> x = load_rows(golden() / (kDebugClip + ".features.npy"), {67, 263});
-  const Matrix<double> z = norm.normalise(x);
-  CHECK(max_abs_diff(norm.denormalise(z), x) < 1e-12);
+  const Matrix<double> z = norm.normalized(x);
+  CHECK(max_abs_diff(norm.denormalized(z), x) < 1e-12);
   CHECK((z(3, 10) * norm.stddev()(10) + norm.mean()(10)) == Approx(x(3, 10)).epsilon(1e-14));
-  const Matrix<float> zf = norm.normalise<float>(x.cast<float>());
+  // Float: the same map at float rounding, both directions; the in-place forms give the copying forms'
+  // numbers exactly, on a whole matrix and on a block of one.
+  const Matrix<float> xf = x.cast<float>();
+  const Matrix<float> zf = norm.normalized(xf);
   CHECK(max_abs_diff(zf.cast<double>(), z) < 1e-4);
-  CHECK(max_abs_diff(norm.denormalise_backward<double>(Matrix<double>::Ones(2, 263)).row(1), norm.stddev()) == 0.0);
-  CHECK_THROWS_WITH(norm.normalise<double>(Matrix<double>::Zero(2, 259)), Catch::Contains("Normalizer.normalise") && Catch::Contains("263"));
+  CHECK(std::abs(zf(2, 7) - (xf(2, 7) - norm.mean()(7)) / norm.stddev()(7)) < 1e-5);
+  CHECK(max_abs_diff(norm.denormalized(zf).cast<double>(), xf.cast<double>()) < 1e-4);
+  Matrix<float> inplace = xf;
+  norm.normalize(inplace);
+  CHECK(inplace == zf);
+  norm.denormalize(inplace);
+  CHECK(inplace == norm.denormalized(zf));
+  Matrix<float> partly = xf;
+  auto rows = partly.middleRows(5, 3);
+  norm.normalize(rows);
+  CHECK(partly.middleRows(5, 3) == zf.middleRows(5, 3));
+  CHECK(partly.topRows(5) == xf.topRows(5));
+  CHECK(partly.bottomRows(59) == xf.bottomRows(59));
+  CHECK(max_abs_diff(norm.denormalize_backward(Matrix<double>::Ones(2, 263)).row(1), norm.stddev()) == 0.0);
+  CHECK_THROWS_AS(norm.normalized(Matrix<double>::Zero(2, 259)), fcm::ShapeError);
+  CHECK_THROWS_WITH(norm.normalized(Matrix<double>::Zero(2, 259)), Catch::Contains("Normalizer::normalize") && Catch::Contains("263"));
+  Matrix<float> narrow = Matrix<float>::Zero(2, 262);
+  CHECK_THROWS_WITH(norm.denormalize(narrow), Catch::Contains("Normalizer::denormalize") && Catch::Contains("263"));
+  CHECK_THROWS_WITH(norm.denormalize_backward(narrow), Catch::Contains("Normalizer::denormalize_backward") && Catch::Contains("263"));
+  // The evaluator's statistics are float64 files (Mean/Std are float32); they load into the same type.
+  CHECK(fm::Normalizer::load(dir / "evaluator_t2m_mean.npy", dir / "evaluator_t2m_std.npy").dim() == 263);
+
+  // T2M's feat_bias: std of the root (0:4) and contacts (259:263) divided once, the rest and the mean kept.
+  const fm::Normalizer b = norm.with_feature_bias(5.0);
+  CHECK(b.stddev()(0) == norm.stddev()(0) / 5.0);
+  CHECK(b.stddev()(3) == norm.stddev()(3) / 5.0);
+  CHECK(b.stddev()(259) == norm.stddev()(259) / 5.0);
+  CHECK(b.stddev()(262) == norm.stddev()(262) / 5.0);
+  CHECK(b.stddev()(4) == norm.stddev()(4));
+  CHECK(b.stddev()(258) == norm.stddev()(258));
+  CHECK(b.mean() == norm.mean());
+  CHECK_THROWS_AS(norm.with_feature_bias(0.0), std::invalid_argument);
+  CHECK_THROWS_WITH(fm::Normalizer(fcm::RowVector<double>::Zero(10), fcm::RowVector<double>::Ones(10)).with_feature_bias(5.0),
+                    Catch::Contains("with_feature_bias") && Catch::Contains("263"));
 
   const auto tmp = std::filesystem::temp_directory_path() / ("fcm_motion_norm_" + std::to_string(::getpid()));
   std::filesystem::create_directories(tmp);
   Matrix<double> mean = norm.mean(), sd = norm.stddev();
   fcm::save_npy(tmp / "short.npy", mean.leftCols(262).eval(), {262});
-  fcm::save_npy(tmp / "two_d.npy", mean, {1, 263});
+  fcm::save_npy(tmp / "two_d.npy", sd, {1, 263});
+  fcm::save_npy(tmp / "column.npy", sd, {263, 1});
+  fcm::save_npy(tmp / "ten.npy", sd.leftCols(10).eval(), {10});
   sd(0, 17) = 0.0;
   fcm::save_npy(tmp / "zero_std.npy", sd, {263});
+  // (D,) and (1, D) are the same statistics.
+  CHECK(fm::Normalizer::load(dir / "Mean.npy", tmp / "two_d.npy").stddev() == norm.stddev());
   CHECK_THROWS_AS(fm::Normalizer::load(tmp / "short.npy", dir / "Std.npy"), fcm::FormatError);
   CHECK_THROWS_WITH(fm::Normalizer::load(tmp / "short.npy", dir / "Std.npy"),
-                    Catch::Contains("short.npy") && Catch::Contains("(262,)") && Catch::Contains("(263,)"));
-  CHECK_THROWS_WITH(fm::Normalizer::load(dir / "Mean.npy", tmp / "two_d.npy"),
-                    Catch::Contains("two_d.npy") && Catch::Contains("(1, 263)"));
+                    Catch::Contains("short.npy") && Catch::Contains("[262]") && Catch::Contains("[263] or [1, 263]"));
+  CHECK_THROWS_AS(fm::Normalizer::load(dir / "Mean.npy", tmp / "short.npy"), fcm::FormatError);
+  CHECK_THROWS_WITH(fm::Normalizer::load(dir / "Mean.npy", tmp / "short.npy"), Catch::Contains("short.npy") && Catch::Contains("[262]"));
+  CHECK_THROWS_AS(fm::Normalizer::load(dir / "Mean.npy", tmp / "column.npy"), fcm::FormatError);
+  CHECK_THROWS_WITH(fm::Normalizer::load(dir / "Mean.npy", tmp / "column.npy"),
+                    Catch::Contains("column.npy") && Catch::Contains("[263, 1]"));
+  CHECK_THROWS_AS(fm::Normalizer::load(dir / "Mean.npy", tmp / "zero_std.npy"), fcm::FormatError);
   CHECK_THROWS_WITH(fm::Normalizer::load(dir / "Mean.npy", tmp / "zero_std.npy"),
                     Catch::Contains("zero_std.npy") && Catch::Contains("std[17]"));
+  // dim < 0 takes any D, but the same in both files.
+  CHECK(fm::Normalizer::load(tmp / "ten.npy", tmp / "ten.npy", -1).dim() == 10);
+  CHECK_THROWS_AS(fm::Normalizer::load(dir / "Mean.npy", tmp / "ten.npy", -1), fcm::FormatError);
+  CHECK_THROWS_WITH(fm::Normalizer::load(dir / "Mean.npy", tmp / "ten.npy", -1),
+                    Catch::Contains("Mean.npy") && Catch::Contains("ten.npy") && Catch::Contains("263") && Catch::Contains("10"));
   CHECK_THROWS_AS(fm::Normalizer::load(dir / "Mean.npy", tmp / "missing.npy"), std::exception);
-  CHECK_THROWS_AS(fm::Normalizer(fcm::RowVector<double>::Zero(3), fcm::RowVector<double>::Zero(3)), std::invalid_argument);
   std::filesystem::remove_all(tmp);
+
+  // In-memory statistics: the same rules, as invalid_argument / ShapeError naming the index.
+  using fcm::RowVector;
+  CHECK_THROWS_AS(fm::Normalizer(RowVector<double>::Zero(3), RowVector<double>::Zero(3)), std::invalid_argument);
+  CHECK_THROWS_WITH(fm::Normalizer(RowVector<double>::Zero(3), RowVector<double>::Zero(3)), Catch::Contains("std[0]"));
+  const RowVector<double> inf_std = RowVector<double>::Constant(3, std::numeric_limits<double>::infinity());
+  CHECK_THROWS_WITH(fm::Normalizer(RowVector<double>::Zero(3), inf_std), Catch::Contains("std[0]"));
+  RowVector<double> nan_mean = RowVector<double>::Zero(3);
+  nan_mean(2) = std::nan("");
+  CHECK_THROWS_WITH(fm::Normalizer(nan_mean, RowVector<double>::Ones(3)), Catch::Contains("mean[2]"));
+  CHECK_THROWS_AS(fm::Normalizer(RowVector<double>::Zero(3), RowVector<double>::Ones(4)), fcm::ShapeError);
+  CHECK_THROWS_AS(fm::Normalizer(RowVector<double>(0), RowVector<double>(0)), fcm::ShapeError);
 }
 
 // ---------------------------------------------------------------------------------------------------------

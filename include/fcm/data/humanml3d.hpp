@@ -4,7 +4,7 @@
 //   new_joint_vecs/<id>.npy   (T, 263) float features at 20 fps
 //   texts/<id>.txt            one caption per line: caption#word/POS word/POS ...#start#end
 //   train.txt, val.txt, test.txt, ...   ids, one per line
-//   Mean.npy, Std.npy          (263,) statistics; normalisation is (x - Mean) / Std
+//   Mean.npy, Std.npy          (263,) statistics; normalisation is (x - Mean) / Std (fcm::motion::Normalizer)
 //
 // Loading follows momask-codes' data/t2m_dataset.py (Text2MotionDataset / Text2MotionDatasetEval):
 //   * a file is kept when min_length <= T < max_length (40 and 200; KIT-ML uses 24);
@@ -35,6 +35,7 @@
 #include "fcm/core/tensor.hpp"
 #include "fcm/data/hash.hpp"
 #include "fcm/io/npy.hpp"
+#include "fcm/motion/features.hpp"
 
 #include <range/v3/range/conversion.hpp>
 #include <range/v3/view/chunk.hpp>
@@ -55,6 +56,7 @@
 namespace fcm::data {
 
 inline constexpr Index kHumanML3DDim = 263;
+static_assert(kHumanML3DDim == motion::kFeatureDim, "the folder format stores the motion representation");
 inline constexpr double kHumanML3DFps = 20.0;
 
 // One spaCy token as HumanML3D stores it: "walk/VERB".
@@ -189,70 +191,6 @@ inline std::vector<std::pair<size_t, std::string>> read_split_file(const std::fi
   }
   return out;
 }
-
-// Per-dimension (x - mean) / std.
-struct Normalizer {
-  RowVector<float> mean;
-  RowVector<float> std;
-
-  Index dim() const { return mean.cols(); }
-
-  // Validates: equal sizes, finite values, std > 0.
-  static Normalizer from(RowVector<float> mean_, RowVector<float> std_, const std::string& what = "Normalizer") {
-    if (mean_.cols() != std_.cols() || mean_.cols() == 0)
-      throw ShapeError(what + ": mean has " + std::to_string(mean_.cols()) + " values and std " + std::to_string(std_.cols()) +
-                       ", expected the same non-zero number");
-    for (Index j = 0; j < std_.cols(); ++j) {
-      if (!std::isfinite(mean_(j))) throw FormatError(what + ": mean[" + std::to_string(j) + "] is not finite");
-      if (!(std_(j) > 0.0f) || !std::isfinite(std_(j)))
-        throw FormatError(what + ": std[" + std::to_string(j) + "] = " + std::to_string(std_(j)) + ", expected a finite value > 0");
-    }
-    return Normalizer{std::move(mean_), std::move(std_)};
-  }
-
-  // Mean.npy / Std.npy of shape (D,) or (1, D); want_dim < 0 accepts any D.
-  static Normalizer load(const std::filesystem::path& mean_path, const std::filesystem::path& std_path, Index want_dim = kHumanML3DDim) {
-    const auto read = [&](const std::filesystem::path& p) {
-      const NpyMatrix<float> m = load_npy_matrix<float>(p);
-      if (m.shape.size() > 2 || m.matrix.rows() != 1 || (want_dim >= 0 && m.matrix.cols() != want_dim))
-        throw FormatError("statistics file '" + p.string() + "': shape " + fcm::detail::dims_string(m.shape) + ", expected [" +
-                          (want_dim >= 0 ? std::to_string(want_dim) : std::string("D")) + "]");
-      return RowVector<float>(m.matrix.row(0));
-    };
-    return from(read(mean_path), read(std_path), "statistics '" + mean_path.string() + "', '" + std_path.string() + "'");
-  }
-
-  // T2M / MoMask training scale the root (0:4) and foot-contact (259:263) std down by feat_bias (default 5)
-  // so those dimensions weigh more. Applied exactly once here; the original divides in place once per
-  // constructed dataset.
-  Normalizer with_feature_bias(float feat_bias) const {
-    if (dim() != kHumanML3DDim) throw ShapeError("Normalizer::with_feature_bias: needs the 263-d layout, got " + std::to_string(dim()));
-    if (!(feat_bias > 0.0f)) throw std::invalid_argument("Normalizer::with_feature_bias: feat_bias must be > 0");
-    Normalizer n = *this;
-    n.std.segment(0, 4) /= feat_bias;
-    n.std.segment(259, 4) /= feat_bias;
-    return n;
-  }
-
-  void normalize(Matrix<float>& x) const {
-    require_shape("Normalizer::normalize: x", x.rows(), x.cols(), -1, dim());
-    x.array().rowwise() -= mean.array();
-    x.array().rowwise() /= std.array();
-  }
-  void denormalize(Matrix<float>& x) const {
-    require_shape("Normalizer::denormalize: x", x.rows(), x.cols(), -1, dim());
-    x.array().rowwise() *= std.array();
-    x.array().rowwise() += mean.array();
-  }
-  Matrix<float> normalized(Matrix<float> x) const {
-    normalize(x);
-    return x;
-  }
-  Matrix<float> denormalized(Matrix<float> x) const {
-    denormalize(x);
-    return x;
-  }
-};
 
 // A uniformly random permutation of 0..n-1 (Fisher-Yates on fcm::Rng, identical on every platform).
 inline std::vector<size_t> shuffled_indices(size_t n, Rng& rng) {
@@ -489,8 +427,9 @@ struct Batch {
 template <class Source>
 class Batcher {
  public:
-  // The source (and the normalizer, if given) must outlive the batcher.
-  Batcher(const Source& source, BatchConfig cfg, const Normalizer* normalizer = nullptr)
+  // The source (and the normalizer, if given) must outlive the batcher. The normalizer is the
+  // representation's (fcm::motion::Normalizer, e.g. load(Mean.npy, Std.npy).with_feature_bias(5)).
+  Batcher(const Source& source, BatchConfig cfg, const motion::Normalizer* normalizer = nullptr)
       : src_(source), cfg_(std::move(cfg)), norm_(normalizer) {
     if (cfg_.batch_size < 1) throw std::invalid_argument("Batcher: batch_size must be >= 1");
     if (cfg_.bucket_width < 0) throw std::invalid_argument("Batcher: bucket_width must be >= 0");
@@ -498,7 +437,7 @@ class Batcher {
       throw ShapeError("Batcher: normalizer has " + std::to_string(norm_->dim()) + " dimensions, the source " + std::to_string(src_.dim()));
   }
 
-  Batcher(const Source&&, BatchConfig, const Normalizer* = nullptr) = delete;  // would dangle
+  Batcher(const Source&&, BatchConfig, const motion::Normalizer* = nullptr) = delete;  // would dangle
 
   const BatchConfig& config() const { return cfg_; }
 
@@ -566,10 +505,7 @@ class Batcher {
       require_shape("Batcher: motion of sample '" + out.ids[static_cast<size_t>(b)] + "'", m.rows(), m.cols(), src_.length(i), D);
       auto rows = out.motion.middleRows(b * T, c.length);
       rows = m.middleRows(c.offset, c.length);
-      if (norm_) {
-        rows.array().rowwise() -= norm_->mean.array();
-        rows.array().rowwise() /= norm_->std.array();
-      }
+      if (norm_) norm_->normalize(rows);
       lengths.push_back(c.length);
     }
     out.padding = Padding(T, std::move(lengths));
@@ -591,7 +527,7 @@ class Batcher {
  private:
   const Source& src_;
   BatchConfig cfg_;
-  const Normalizer* norm_;
+  const motion::Normalizer* norm_;
 };
 
 }  // namespace fcm::data

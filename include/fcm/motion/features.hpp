@@ -28,6 +28,7 @@
 #include <filesystem>
 #include <stdexcept>
 #include <string>
+#include <utility>
 #include <vector>
 
 namespace fcm::motion {
@@ -385,71 +386,120 @@ Matrix<T> recover_from_ric(const Matrix<T>& features) {
 }
 
 // ---------------------------------------------------------------------------------------------------------
-// Normalisation by HumanML3D's Mean.npy / Std.npy: x_norm = (x - mean) / std per dim.
+// Normalisation by HumanML3D's Mean.npy / Std.npy: x_norm = (x - mean) / std per dim. The one normaliser of
+// the library: the representation owns it, the data pipelines (fcm::data::Batcher) use it.
+//
+// The statistics are kept in double and every map computes in double whatever the caller's scalar, so a
+// float and a double caller see the same numbers up to the final rounding (Mean.npy / Std.npy are float32
+// and so are exact in double).
 // ---------------------------------------------------------------------------------------------------------
 class Normalizer {
  public:
-  // mean, stddev [1, D]; every stddev must be > 0. `source` names the statistics in messages.
+  // mean, stddev [1, D], D > 0; every mean finite, every stddev finite and > 0. `source` names the
+  // statistics in messages.
   Normalizer(RowVector<double> mean, RowVector<double> stddev, const std::string& source = "Normalizer")
       : mean_(std::move(mean)), std_(std::move(stddev)) {
     if (mean_.cols() != std_.cols() || mean_.cols() == 0)
       throw ShapeError(source + ": mean has " + std::to_string(mean_.cols()) + " dims and std " +
                        std::to_string(std_.cols()) + " (expected the same, non-zero)");
-    for (Index d = 0; d < std_.cols(); ++d)
-      if (!(std_(d) > 0.0) || !std::isfinite(mean_(d)))
+    for (Index d = 0; d < std_.cols(); ++d) {
+      if (!std::isfinite(mean_(d)))
+        throw std::invalid_argument(source + ": mean[" + std::to_string(d) + "] = " + std::to_string(mean_(d)) +
+                                    "; every mean must be finite");
+      if (!(std_(d) > 0.0) || !std::isfinite(std_(d)))
         throw std::invalid_argument(source + ": std[" + std::to_string(d) + "] = " + std::to_string(std_(d)) +
-                                    " (mean " + std::to_string(mean_(d)) + "); every std must be > 0 and finite");
+                                    "; every std must be finite and > 0");
+    }
   }
 
-  // Mean.npy and Std.npy, each 1-d of `dim` values (float32 or float64).
+  // Mean.npy and Std.npy, each of shape (D,) or (1, D), float32 or float64, with D == dim (dim < 0 accepts
+  // any D, the same in both files). Bad contents throw FormatError naming the file (and the index).
   static Normalizer load(const std::filesystem::path& mean_npy, const std::filesystem::path& std_npy,
                          Index dim = kFeatureDim) {
-    const RowVector<double> m = read(mean_npy, dim), s = read(std_npy, dim);
-    for (Index d = 0; d < dim; ++d)
+    const RowVector<double> m = read(mean_npy, dim), s = read(std_npy, dim);  // load_npy rejects NaN / inf
+    if (m.cols() != s.cols())
+      throw FormatError("statistics '" + mean_npy.string() + "', '" + std_npy.string() + "': the mean has " +
+                        std::to_string(m.cols()) + " values and the std " + std::to_string(s.cols()) +
+                        ", expected the same number");
+    for (Index d = 0; d < s.cols(); ++d)
       if (!(s(d) > 0.0))
         throw FormatError("npy file '" + std_npy.string() + "': std[" + std::to_string(d) + "] = " +
                           std::to_string(s(d)) + ", every std must be > 0 (normalising would divide by it)");
-    return Normalizer(m, s, mean_npy.string());
+    return Normalizer(m, s, "statistics '" + mean_npy.string() + "', '" + std_npy.string() + "'");
+  }
+
+  // T2M / MoMask training divide the std of the root (dims 0:4) and of the foot contacts (259:263) by
+  // feat_bias (5 there) so that those dims weigh more. A copy, so the bias is applied exactly once (the
+  // original divides in place once per constructed dataset); in double, where the original used float32.
+  Normalizer with_feature_bias(double feat_bias) const {
+    if (dim() != kFeatureDim)
+      throw ShapeError("Normalizer::with_feature_bias: needs the " + std::to_string(kFeatureDim) + "-d layout, got " +
+                       std::to_string(dim()) + " dims");
+    if (!(feat_bias > 0.0) || !std::isfinite(feat_bias))
+      throw std::invalid_argument("Normalizer::with_feature_bias: feat_bias = " + std::to_string(feat_bias) +
+                                  ", expected a finite value > 0");
+    Normalizer n = *this;
+    n.std_.segment(kRootYawVelOffset, kRicOffset - kRootYawVelOffset) /= feat_bias;
+    n.std_.segment(kContactsOffset, kContactsSize) /= feat_bias;
+    return n;
   }
 
   Index dim() const { return mean_.cols(); }
   const RowVector<double>& mean() const { return mean_; }
   const RowVector<double>& stddev() const { return std_; }
 
-  // x [N, D] -> (x - mean) / std
-  template <class T>
-  Matrix<T> normalise(const Matrix<T>& x) const {
-    check("Normalizer.normalise input", x);
-    return ((x.template cast<double>().rowwise() - mean_).array().rowwise() / std_.array()).matrix().template cast<T>();
+  // In place, on a matrix or a writable block [N, D]: x <- (x - mean) / std.
+  template <class Derived>
+  void normalize(Eigen::MatrixBase<Derived>& x) const {
+    check("Normalizer::normalize: x", x);
+    x.derived() = ((x.template cast<double>().rowwise() - mean_).array().rowwise() / std_.array())
+                      .matrix()
+                      .template cast<typename Derived::Scalar>();
   }
-  // x [N, D] -> x * std + mean
-  template <class T>
-  Matrix<T> denormalise(const Matrix<T>& x) const {
-    check("Normalizer.denormalise input", x);
-    return ((x.template cast<double>().array().rowwise() * std_.array()).matrix().rowwise() + mean_).template cast<T>();
+  // In place: x <- x * std + mean.
+  template <class Derived>
+  void denormalize(Eigen::MatrixBase<Derived>& x) const {
+    check("Normalizer::denormalize: x", x);
+    x.derived() = ((x.template cast<double>().array().rowwise() * std_.array()).matrix().rowwise() + mean_)
+                      .template cast<typename Derived::Scalar>();
   }
-  // Gradient through denormalise: d/dx_norm = d/dx * std (what an FK loss on predicted normalised features needs).
-  template <class T>
-  Matrix<T> denormalise_backward(const Matrix<T>& dy) const {
-    check("Normalizer.denormalise_backward gradient", dy);
-    return (dy.template cast<double>().array().rowwise() * std_.array()).matrix().template cast<T>();
+  // Copying forms of the two above (the same numbers), for any expression [N, D].
+  template <class Derived>
+  Matrix<typename Derived::Scalar> normalized(const Eigen::MatrixBase<Derived>& x) const {
+    Matrix<typename Derived::Scalar> y = x;
+    normalize(y);
+    return y;
+  }
+  template <class Derived>
+  Matrix<typename Derived::Scalar> denormalized(const Eigen::MatrixBase<Derived>& x) const {
+    Matrix<typename Derived::Scalar> y = x;
+    denormalize(y);
+    return y;
+  }
+  // Gradient through denormalize: dL/dx_norm = dL/dx * std (what an FK loss on predicted normalised
+  // features needs). dy [N, D] -> [N, D].
+  template <class Derived>
+  Matrix<typename Derived::Scalar> denormalize_backward(const Eigen::MatrixBase<Derived>& dy) const {
+    check("Normalizer::denormalize_backward: dy", dy);
+    return (dy.template cast<double>().array().rowwise() * std_.array()).matrix().template cast<typename Derived::Scalar>();
   }
 
  private:
-  template <class T>
-  void check(const std::string& what, const Matrix<T>& x) const {
+  template <class Derived>
+  void check(const std::string& what, const Eigen::MatrixBase<Derived>& x) const {
     require_shape(what, x.rows(), x.cols(), -1, dim());
   }
+  // One file: (D,) or (1, D), D > 0 and D == dim unless dim < 0.
   static RowVector<double> read(const std::filesystem::path& path, Index dim) {
     const NpyArray<double> a = load_npy<double>(path);
-    if (a.shape.size() != 1 || a.shape[0] != dim) {
-      std::string got = "(";
-      for (size_t i = 0; i < a.shape.size(); ++i) got += (i ? ", " : "") + std::to_string(a.shape[i]);
-      got += a.shape.size() == 1 ? ",)" : ")";
-      throw FormatError("npy file '" + path.string() + "': shape " + got + ", expected (" + std::to_string(dim) +
-                        ",): one value per feature dim");
+    const bool row = a.shape.size() == 1 || (a.shape.size() == 2 && a.shape[0] == 1);
+    const Index n = row ? a.shape.back() : -1;
+    if (!row || n < 1 || (dim >= 0 && n != dim)) {
+      const std::string d = dim >= 0 ? std::to_string(dim) : std::string("D");
+      throw FormatError("npy file '" + path.string() + "': shape " + fcm::detail::dims_string(a.shape) + ", expected [" +
+                        d + "] or [1, " + d + "] (one value per feature dim" + (dim < 0 ? ", D > 0)" : ")"));
     }
-    RowVector<double> v(dim);
+    RowVector<double> v(n);
     std::copy(a.data.begin(), a.data.end(), v.data());
     return v;
   }
