@@ -11,7 +11,7 @@ packages=(
   # to the reference BLAS that Debian installs by default
   python3-torch python3-numpy libopenblas0-pthread
   # third-party checks of our outputs: Blender imports exported BVH; headless Chromium renders the viewer
-  blender chromium
+  blender chromium fonts-dejavu-core
 )
 
 missing=()

@@ -1,0 +1,27 @@
+# The flowcomotion command-line tool (convert, view) and its end-to-end tests.
+find_package(CLI11 2.1 REQUIRED CONFIG)
+
+add_executable(flowcomotion flowcomotion.cpp)
+target_link_libraries(flowcomotion PRIVATE fcm::fcm fcm_build_flags CLI11::CLI11)
+target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_VERSION="${PROJECT_VERSION}")
+install(TARGETS flowcomotion RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+
+if(FCM_BUILD_TESTS)
+  # The same defaults as the C++ tests (tests/CMakeLists.txt); FCM_DATA_DIR / FCM_GOLDEN_DIR in the
+  # environment override them when the tests run.
+  set(FCM_DATA_DIR "${PROJECT_SOURCE_DIR}/../shared/data" CACHE PATH "Motion data for the tests")
+  set(FCM_GOLDEN_DIR "${PROJECT_SOURCE_DIR}/../shared/golden" CACHE PATH "Golden reference outputs for the tests")
+  find_program(FCM_SYSTEM_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+  if(NOT FCM_SYSTEM_PYTHON)
+    message(FATAL_ERROR "the flowcomotion tests need Debian's /usr/bin/python3 with numpy (scripts/setup.sh)")
+  endif()
+  # Good and bad paths of `flowcomotion convert` / `view`, against real BVH and the golden HumanML3D data.
+  add_test(NAME cli_flowcomotion
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/run_cli_tests.py
+      --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR} --golden-dir ${FCM_GOLDEN_DIR})
+  # The HTML viewer rendered by headless Chromium: the figure must actually be drawn where it projects.
+  add_test(NAME viewer_screenshot
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/viewer/run_viewer_test.py
+      --binary $<TARGET_FILE:flowcomotion> --golden-dir ${FCM_GOLDEN_DIR})
+  set_tests_properties(cli_flowcomotion viewer_screenshot PROPERTIES TIMEOUT 300)
+endif()
