@@ -7,6 +7,9 @@
 #define FCM_VERSION_PATCH 0
 
 #include "fcm/core.hpp"
+#include "fcm/data.hpp"
 #include "fcm/io.hpp"
+#include "fcm/motion.hpp"
 #include "fcm/nn.hpp"
 #include "fcm/optim.hpp"
+#include "fcm/viz/html_viewer.hpp"
