@@ -429,8 +429,18 @@ inline std::string safetensors_header(const SafetensorsFile& file, const std::st
                        std::to_string(t.data.size()));
     json shape = json::array();
     for (Index d : t.shape) shape.push_back(d);
-    h += (first ? "" : ",") + key(name) + ":{\"dtype\":\"" + dtype_name(t.dtype) + "\",\"shape\":" + shape.dump() +
-         ",\"data_offsets\":[" + std::to_string(offset) + "," + std::to_string(offset + size) + "]}";
+    // Appended piece by piece: a chain of operator+ on temporaries trips GCC 12's -Wrestrict false positive.
+    if (!first) h += ',';
+    h += key(name);
+    h += ":{\"dtype\":\"";
+    h += dtype_name(t.dtype);
+    h += "\",\"shape\":";
+    h += shape.dump();
+    h += ",\"data_offsets\":[";
+    h += std::to_string(offset);
+    h += ',';
+    h += std::to_string(offset + size);
+    h += "]}";
     offset += size;
     first = false;
   }
