@@ -43,3 +43,8 @@ find_program(FCM_SYSTEM_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
 if(FCM_SYSTEM_PYTHON)
   add_test(NAME parity_fixtures_fresh COMMAND ${FCM_SYSTEM_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/parity/check_fresh.py)
 endif()
+
+# catch_discover_tests passes each name to the executable as a test spec: '[' starts a tag and ';' splits
+# CMake's list, so such a name silently runs nothing ("No tests ran", exit 0). Keep names free of them.
+add_test(NAME catch_test_names_are_safe
+  COMMAND sh -c "! '$<TARGET_FILE:fcm_tests>' --list-test-names-only | grep -n '[][;]'")

@@ -174,7 +174,7 @@ TEST_CASE("HumanML3D: a folder in the original format loads its captions, tokens
   CHECK(ids_of(test) == std::vector<std::string>{"000004"});
 }
 
-TEST_CASE("HumanML3D: segment cuts are [int(start*20), int(end*20)) clamped to the clip; the filter is 40 <= T < 200 after cutting", "[data][humanml3d]") {
+TEST_CASE("HumanML3D: segment cuts are int(start*20) to int(end*20) (end excluded), clamped to the clip, and the filter 40 <= T < 200 applies after cutting", "[data][humanml3d]") {
   Hml3dFolder f;
   HumanML3DDataset ds(f.dir.path, "train");
   // 1.33 s * 20 = 26.6 -> 26; 4.99 s * 20 = 99.8 -> 99.
@@ -353,7 +353,7 @@ TEST_CASE("choose_crop: multiples of 4, one unit shorter a third of the time, at
   CHECK(c.length == 148);
 }
 
-TEST_CASE("Batcher: padded [B*T, 263] batches, normalised real rows, zero padding, aligned captions", "[data][batch]") {
+TEST_CASE("Batcher: padded (B*T, 263) batches, normalised real rows, zero padding, aligned captions", "[data][batch]") {
   Hml3dFolder f;
   HumanML3DDataset ds(f.dir.path, "train");
   Rng srng(21);
@@ -518,7 +518,7 @@ std::vector<std::string> cfg_labels(const fs::path& file) {
 
 }  // namespace
 
-TEST_CASE("Bandai: file names parse into dataset, content, style and take; malformed names are rejected", "[data][bandai]") {
+TEST_CASE("Bandai: file names parse into dataset, content, style and take, and malformed names are rejected", "[data][bandai]") {
   const BandaiClip c = parse_bandai_name("/x/dataset-2_walk-turn-left_normal_001.bvh");
   CHECK(c.dataset == "dataset-2");
   CHECK(c.content == "walk-turn-left");

@@ -182,7 +182,7 @@ TEST_CASE("Gaussian KL passes the gradient checker in both reductions, masked an
   CHECK(fcm::gaussian_kl(m1, l1).value == Approx(0.5 * (2.0 - std::log(2.0))).epsilon(1e-14));
 }
 
-TEST_CASE("DINO loss passes the gradient checker (student only; teacher and centre are stop-gradient)",
+TEST_CASE("DINO loss passes the gradient checker (student only: teacher and centre are stop-gradient)",
           "[loss][gradcheck]") {
   const Matrix<double> t = random_matrix(5, 6, 21, 0.3), s = random_matrix(5, 6, 22, 0.3),
                        c = random_matrix(1, 6, 23, 0.1);

@@ -136,7 +136,7 @@ TEST_CASE("LearnedPositionalEmbedding passes the gradient checker for several ba
   }
 }
 
-TEST_CASE("LearnedPositionalEmbedding adds weight[t] to position t of every sample", "[nn][sequence]") {
+TEST_CASE("LearnedPositionalEmbedding adds row t of its table to position t of every sample", "[nn][sequence]") {
   fcm::LearnedPositionalEmbedding<double> pos(fcm::LearnedPositionalEmbeddingConfig{5, 2});
   CHECK(pos.config().max_len == 5);
   CHECK(fcm::LearnedPositionalEmbeddingConfig{}.max_len == 1024);
@@ -191,7 +191,7 @@ TEST_CASE("TimestepFeatures follows DiT's formula: cosines first, zero column fo
   CHECK_THROWS_AS(tf.forward(Matrix<double>::Zero(2, 2)), fcm::ShapeError);
 }
 
-TEST_CASE("TimestepFeatures in float is accurate for t in [0, 1] at time_scale 1000", "[nn][sequence]") {
+TEST_CASE("TimestepFeatures in float is accurate for t from 0 to 1 at time_scale 1000", "[nn][sequence]") {
   const Matrix<double> t = random_matrix(16, 1, 9).cwiseAbs().cwiseMin(1.0).cast<float>().cast<double>();
   const Matrix<double> yd = fcm::TimestepFeatures<double>(fcm::TimestepFeaturesConfig{64}).forward(t);
   const Matrix<float> yf = fcm::TimestepFeatures<float>(fcm::TimestepFeaturesConfig{64}).forward(t.cast<float>());
@@ -377,7 +377,7 @@ TEST_CASE("TimeResample (area and linear) passes the gradient checker for uneven
     }
 }
 
-TEST_CASE("Area downsampling averages PyTorch's adaptive windows; a constant stays constant", "[nn][sequence]") {
+TEST_CASE("Area downsampling averages PyTorch's adaptive windows and keeps a constant constant", "[nn][sequence]") {
   using M = fcm::ResampleMode;
   for (auto [t_in, t_out] : {std::pair<Index, Index>{49, 13}, {10, 3}, {7, 10}, {6, 6}}) {
     const Matrix<double> c = Matrix<double>::Constant(2 * t_in, 3, 2.5);

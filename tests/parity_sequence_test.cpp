@@ -96,7 +96,7 @@ TEST_CASE("Embedding matches torch.nn.Embedding, repeated ids included", "[parit
   });
 }
 
-TEST_CASE("LearnedPositionalEmbedding matches x + weight[:T]", "[parity][sequence]") {
+TEST_CASE("LearnedPositionalEmbedding matches x plus the first T rows of its table", "[parity][sequence]") {
   const Fixture fx("posemb_add");
   const auto [batch, time] = batch_shape(fx, "x");
   in_both_precisions([&](auto tag, double tol) {
