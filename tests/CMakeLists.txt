@@ -14,8 +14,9 @@ target_compile_definitions(fcm_tests PRIVATE
   FCM_TEST_FIXTURES_DIR="${CMAKE_CURRENT_SOURCE_DIR}/parity/fixtures"
   FCM_TEST_DATA_DIR="${FCM_DATA_DIR}"
   FCM_TEST_GOLDEN_DIR="${FCM_GOLDEN_DIR}")
-# A Catch2 case that cannot run here (Blender missing) says SKIPPED, and ctest reports it as skipped.
-catch_discover_tests(fcm_tests PROPERTIES SKIP_REGULAR_EXPRESSION "SKIPPED: ")
+# A Catch2 case that cannot run here (Blender missing) says SKIPPED and ctest reports it as skipped; a name
+# that matches no test case ("No tests ran", which Catch2 exits 0 on) fails instead of passing silently.
+catch_discover_tests(fcm_tests PROPERTIES SKIP_REGULAR_EXPRESSION "SKIPPED: " FAIL_REGULAR_EXPRESSION "No tests ran")
 
 # Packaging: install into a scratch prefix, then build a separate project that uses find_package(fcm).
 add_test(NAME package_consumer
