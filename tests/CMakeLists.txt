@@ -49,3 +49,4 @@ endif()
 # CMake's list, so such a name silently runs nothing ("No tests ran", exit 0). Keep names free of them.
 add_test(NAME catch_test_names_are_safe
   COMMAND sh -c "! '$<TARGET_FILE:fcm_tests>' --list-test-names-only | grep -n '[][;]'")
+fcm_add_failtest(bad_quantizer "fcm::Hybrid: the Quantizer slot needs backward.ctx, dz_q, commit_weight.")

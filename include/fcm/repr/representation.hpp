@@ -1,0 +1,463 @@
+// The motion representation z_gt from the encoder's latent frames h (§3.2-3.3, Table 3), composed at
+// compile time from a Quantizer, a LatentBranch and a Coupling (concepts.hpp; docs/repr.md):
+//
+//   Hybrid<Q, G, C>   z = C(Q(Linear_{d_model -> 64} h), G(h))      64 + 192 = 256   (the paper's model)
+//   LatentOnly<G>     z = G(h)                                      256              (Table 3 "Latent")
+//   TokenOnly<Q>      z = Q(Linear_{d_model -> 256} h)              256              (Table 3 "Token")
+//
+// Every representation: forward(h [B*n, d_model], Padding, Rng*, Context*) const -> RepresentationOutput
+// {z [B*n, 256], commit, kl (both unweighted), the quantiser's and the latent branch's own outputs};
+// backward(ctx, dz, LossWeights{commit, kl}) -> dh, differentiating sum(z * dz) + commit_w commit + kl_w kl;
+// update_codebook(ctx, rng) (the quantiser's EMA step; nothing for LatentOnly). Padded rows of z are exactly 0
+// and padded rows of dh are 0. The Rng, when given, is handed to the quantiser first, then the latent branch.
+#pragma once
+
+#include "fcm/core/parameter.hpp"
+#include "fcm/core/rng.hpp"
+#include "fcm/core/tensor.hpp"
+#include "fcm/nn/linear.hpp"
+#include "fcm/repr/concepts.hpp"
+#include "fcm/repr/coupling.hpp"
+#include "fcm/repr/gaussian.hpp"
+#include "fcm/repr/quantizer.hpp"
+
+#include <string>
+#include <type_traits>
+#include <utility>
+
+// One sentence per broken clause of a slot's contract (the ensmallen way: the first error says what to fix).
+#define FCM_REPR_CHECK_QUANTIZER(WHO, Q, T)                                                                        \
+  static_assert(::fcm::detail::ComponentTypes<Q>,                                                                  \
+                WHO ": the Quantizer slot needs a nested default-constructible Context, a config struct (a nested " \
+                    "Config or a config() accessor) and a constructor from const Config&; see docs/repr.md");      \
+  static_assert(::fcm::detail::QuantizerForward<Q, T>,                                                             \
+                WHO ": the Quantizer slot needs forward(z_e, padding, rng, ctx) const taking (const Matrix<T>&, "  \
+                    "const Padding&, Rng*, Context*) and returning a struct with Matrix<T> z_q and T commit_loss; " \
+                    "see docs/repr.md");                                                                           \
+  static_assert(::fcm::detail::QuantizerBackward<Q, T>,                                                            \
+                WHO ": the Quantizer slot needs backward(ctx, dz_q, commit_weight) taking (const Context&, "       \
+                    "const Matrix<T>&, double) and returning dz_e as Matrix<T>; see docs/repr.md");                \
+  static_assert(::fcm::detail::QuantizerUpdate<Q>,                                                                 \
+                WHO ": the Quantizer slot needs update_codebook(ctx, rng) taking (const Context&, Rng&); "         \
+                    "see docs/repr.md");                                                                           \
+  static_assert(::fcm::HasParameters<Q, T>,                                                                        \
+                WHO ": the Quantizer slot needs template <class F> void visit_parameters(F&& f, const "            \
+                    "std::string& prefix) over Parameter<T>; see docs/conventions.md")
+
+#define FCM_REPR_CHECK_LATENT(WHO, G, T)                                                                           \
+  static_assert(::fcm::detail::ComponentTypes<G>,                                                                  \
+                WHO ": the LatentBranch slot needs a nested default-constructible Context, a config struct (a "    \
+                    "nested Config or a config() accessor) and a constructor from const Config&; see docs/repr.md"); \
+  static_assert(::fcm::detail::LatentBranchForward<G, T>,                                                          \
+                WHO ": the LatentBranch slot needs forward(h, padding, rng, ctx) const taking (const Matrix<T>&, " \
+                    "const Padding&, Rng*, Context*) and returning a struct with Matrix<T> z_c, mu, logvar and "   \
+                    "T kl; see docs/repr.md");                                                                     \
+  static_assert(::fcm::detail::LatentBranchBackward<G, T>,                                                         \
+                WHO ": the LatentBranch slot needs backward(ctx, dz_c, kl_weight) taking (const Context&, "        \
+                    "const Matrix<T>&, double) and returning dh as Matrix<T>; see docs/repr.md");                  \
+  static_assert(::fcm::HasParameters<G, T>,                                                                        \
+                WHO ": the LatentBranch slot needs template <class F> void visit_parameters(F&& f, const "         \
+                    "std::string& prefix) over Parameter<T>; see docs/conventions.md")
+
+#define FCM_REPR_CHECK_COUPLING(WHO, C, T)                                                                         \
+  static_assert(::fcm::detail::ComponentTypes<C>,                                                                  \
+                WHO ": the Coupling slot needs a nested default-constructible Context, a config struct (a nested "  \
+                    "Config or a config() accessor) and a constructor from const Config&; see docs/repr.md");      \
+  static_assert(::fcm::detail::CouplingForward<C, T>,                                                              \
+                WHO ": the Coupling slot needs forward(z_q, z_c, ctx) const taking (const Matrix<T>&, const "      \
+                    "Matrix<T>&, Context*) and returning z as Matrix<T>; see docs/repr.md");                       \
+  static_assert(::fcm::detail::CouplingBackward<C, T>,                                                             \
+                WHO ": the Coupling slot needs backward(ctx, dz) taking (const Context&, const Matrix<T>&) and "   \
+                    "returning a struct with Matrix<T> dz_q and dz_c; see docs/repr.md");                          \
+  static_assert(::fcm::HasParameters<C, T>,                                                                        \
+                WHO ": the Coupling slot needs template <class F> void visit_parameters(F&& f, const "             \
+                    "std::string& prefix) over Parameter<T>; see docs/conventions.md")
+
+#define FCM_REPR_CHECK_SCALAR(WHO, X, T)                                                                           \
+  static_assert(std::is_same_v<typename ::fcm::detail::scalar_or<X, T>::type, T>,                                  \
+                WHO ": every component must use the same scalar type T (all float or all double)")
+
+namespace fcm {
+
+// What a representation without one of the branches reports in its place.
+struct NoQuantizer {};
+struct NoLatentBranch {};
+
+template <class T, class QuantizerStats, class LatentStats>
+struct RepresentationOutput {
+  Matrix<T> z;              // [B*n, out_dim]; padded rows 0
+  T commit = T(0);          // the quantiser's commitment loss, unweighted (0 without a token branch)
+  T kl = T(0);              // the latent branch's KL, unweighted (0 without a latent branch)
+  QuantizerStats quantizer;  // the quantiser's own output: z_q, codes per scale, usage (or NoQuantizer)
+  LatentStats latent;        // the latent branch's own output: z_c, mu, logvar (or NoLatentBranch)
+};
+
+namespace detail {
+// Paper defaults written into a component's config when it has the conventional field; other configs are
+// left as they are and the constructors' dimension checks catch a mismatch.
+template <class QC>
+QC quantizer_config(Index code_dim) {
+  QC c{};
+  if constexpr (requires { c.code_dim = code_dim; }) c.code_dim = code_dim;
+  return c;
+}
+template <class GC>
+GC latent_config(Index in, Index dim) {
+  GC c{};
+  if constexpr (requires { c.in = in; }) c.in = in;
+  if constexpr (requires { c.dim = dim; }) c.dim = dim;
+  return c;
+}
+template <class CC>
+CC coupling_config(Index token_dim, Index latent_dim) {
+  CC c{};
+  if constexpr (requires { c.token_dim = token_dim; }) c.token_dim = token_dim;
+  if constexpr (requires { c.latent_dim = latent_dim; }) c.latent_dim = latent_dim;
+  return c;
+}
+
+inline void require_dim(const std::string& who, const std::string& what, Index got, Index want) {
+  if (got != want)
+    throw ShapeError(who + ": " + what + " is " + std::to_string(got) + " but must be " + std::to_string(want));
+}
+// The dimensions a component reports, if it reports them (-1: it does not).
+template <class Q>
+Index quantizer_code_dim(const Q& q) {
+  if constexpr (requires { { q.config().code_dim } -> std::convertible_to<Index>; })
+    return q.config().code_dim;
+  else
+    return -1;
+}
+template <class G>
+Index latent_in_dim(const G& g) {
+  if constexpr (requires { { g.in_dim() } -> std::convertible_to<Index>; }) return g.in_dim(); else return -1;
+}
+template <class G>
+Index latent_out_dim(const G& g) {
+  if constexpr (requires { { g.out_dim() } -> std::convertible_to<Index>; }) return g.out_dim(); else return -1;
+}
+template <class C>
+Index coupling_dim(const C& c, int which) {
+  if constexpr (requires { c.token_dim(); c.latent_dim(); c.out_dim(); })
+    return which == 0 ? c.token_dim() : which == 1 ? c.latent_dim() : c.out_dim();
+  else
+    return -1;
+}
+inline void require_reported(const std::string& who, const std::string& what, Index got, Index want) {
+  if (got >= 0) require_dim(who, what, got, want);
+}
+}  // namespace detail
+
+// ------------------------------------------------------------------------------------------------ Hybrid
+template <class QC, class GC, class CC>
+struct HybridConfig {
+  Index d_model = 256;
+  Index token_dim = 64;    // the token head's output = the quantiser's code_dim (appendix E.2)
+  Index latent_dim = 192;  // the latent branch's output (appendix E.2)
+  QC quantizer = detail::quantizer_config<QC>(64);
+  GC latent = detail::latent_config<GC>(256, 192);
+  CC coupling = detail::coupling_config<CC>(64, 192);
+  Index out_dim = 256;     // what the coupling returns (64 + 192 for both couplings of coupling.hpp)
+
+  // The paper's sizes for an encoder of width d_model, every sub-config consistent with them.
+  static HybridConfig make(Index d_model_, Index token_dim_ = 64, Index latent_dim_ = 192) {
+    HybridConfig c;
+    c.d_model = d_model_;
+    c.token_dim = token_dim_;
+    c.latent_dim = latent_dim_;
+    c.quantizer = detail::quantizer_config<QC>(token_dim_);
+    c.latent = detail::latent_config<GC>(d_model_, latent_dim_);
+    c.coupling = detail::coupling_config<CC>(token_dim_, latent_dim_);
+    c.out_dim = token_dim_ + latent_dim_;
+    return c;
+  }
+};
+
+template <class Q, class G, class C>
+class Hybrid {
+  using T = typename detail::scalar_or<G, typename detail::scalar_or<Q, float>::type>::type;
+  FCM_REPR_CHECK_QUANTIZER("fcm::Hybrid", Q, T);
+  FCM_REPR_CHECK_LATENT("fcm::Hybrid", G, T);
+  FCM_REPR_CHECK_COUPLING("fcm::Hybrid", C, T);
+  FCM_REPR_CHECK_SCALAR("fcm::Hybrid", Q, T);
+  FCM_REPR_CHECK_SCALAR("fcm::Hybrid", C, T);
+
+ public:
+  using Scalar = T;
+  using QuantizerType = Q;
+  using LatentType = G;
+  using CouplingType = C;
+  using Config = HybridConfig<detail::config_t<Q>, detail::config_t<G>, detail::config_t<C>>;
+  using QuantizerStats = std::remove_cvref_t<decltype(std::declval<const Q&>().forward(
+      std::declval<const Matrix<T>&>(), std::declval<const Padding&>(), std::declval<Rng*>(),
+      std::declval<typename Q::Context*>()))>;
+  using LatentStats = std::remove_cvref_t<decltype(std::declval<const G&>().forward(
+      std::declval<const Matrix<T>&>(), std::declval<const Padding&>(), std::declval<Rng*>(),
+      std::declval<typename G::Context*>()))>;
+  using Output = RepresentationOutput<T, QuantizerStats, LatentStats>;
+
+  struct Context {
+    typename Linear<T>::Context token_head;
+    typename Q::Context quantizer;
+    typename G::Context latent;
+    typename C::Context coupling;
+    Padding pad;
+  };
+
+  explicit Hybrid(const Config& cfg = {})
+      : cfg_(cfg),
+        token_head_(LinearConfig{cfg.d_model, cfg.token_dim}),
+        quantizer_(cfg.quantizer),
+        latent_(cfg.latent),
+        coupling_(cfg.coupling) {
+    const std::string who = "Hybrid";
+    detail::require_reported(who, "the quantizer's code_dim", detail::quantizer_code_dim(quantizer_), cfg.token_dim);
+    detail::require_reported(who, "the latent branch's input width", detail::latent_in_dim(latent_), cfg.d_model);
+    detail::require_reported(who, "the latent branch's output width", detail::latent_out_dim(latent_), cfg.latent_dim);
+    detail::require_reported(who, "the coupling's token_dim", detail::coupling_dim(coupling_, 0), cfg.token_dim);
+    detail::require_reported(who, "the coupling's latent_dim", detail::coupling_dim(coupling_, 1), cfg.latent_dim);
+    detail::require_reported(who, "the coupling's out_dim", detail::coupling_dim(coupling_, 2), cfg.out_dim);
+  }
+
+  // h [B*n, d_model] -> z [B*n, out_dim]
+  Output forward(const Matrix<T>& h, const Padding& pad, Rng* rng, Context* ctx = nullptr) const {
+    require_shape("Hybrid.forward h", h.rows(), h.cols(), -1, cfg_.d_model);
+    pad.check_rows("Hybrid.forward h", h.rows());
+    Output out;
+    const Matrix<T> z_e = token_head_.forward(h, ctx ? &ctx->token_head : nullptr);
+    out.quantizer = quantizer_.forward(z_e, pad, rng, ctx ? &ctx->quantizer : nullptr);
+    out.latent = latent_.forward(h, pad, rng, ctx ? &ctx->latent : nullptr);
+    out.z = coupling_.forward(out.quantizer.z_q, out.latent.z_c, ctx ? &ctx->coupling : nullptr);
+    require_shape("Hybrid.forward coupling output", out.z.rows(), out.z.cols(), h.rows(), cfg_.out_dim);
+    zero_padding(out.z, pad);  // the coupling's norms and biases would otherwise fill padded rows
+    out.commit = static_cast<T>(out.quantizer.commit_loss);
+    out.kl = static_cast<T>(out.latent.kl);
+    if (ctx) ctx->pad = pad;
+    return out;
+  }
+
+  // dz [B*n, out_dim] -> dh [B*n, d_model]
+  Matrix<T> backward(const Context& ctx, const Matrix<T>& dz, const LossWeights& w = {}) {
+    require_shape("Hybrid.backward dz", dz.rows(), dz.cols(), ctx.pad.rows(), cfg_.out_dim);
+    Matrix<T> g = dz;
+    zero_padding(g, ctx.pad);  // padded z rows were set to 0: constants
+    auto grads = coupling_.backward(ctx.coupling, g);
+    const Matrix<T> dz_e = quantizer_.backward(ctx.quantizer, grads.dz_q, w.commit);
+    Matrix<T> dh = token_head_.backward(ctx.token_head, dz_e);
+    dh += latent_.backward(ctx.latent, grads.dz_c, w.kl);
+    return dh;
+  }
+
+  decltype(auto) update_codebook(const Context& ctx, Rng& rng) { return quantizer_.update_codebook(ctx.quantizer, rng); }
+
+  template <class F>
+  void visit_parameters(F&& f, const std::string& prefix = "") {
+    token_head_.visit_parameters(f, prefix + "token_head.");
+    quantizer_.visit_parameters(f, prefix + "quantizer.");
+    latent_.visit_parameters(f, prefix + "latent.");
+    coupling_.visit_parameters(f, prefix + "coupling.");
+  }
+
+  const Config& config() const { return cfg_; }
+  Index in_dim() const { return cfg_.d_model; }
+  Index out_dim() const { return cfg_.out_dim; }
+  Linear<T>& token_head() { return token_head_; }
+  Q& quantizer() { return quantizer_; }
+  G& latent() { return latent_; }
+  C& coupling() { return coupling_; }
+
+ private:
+  Config cfg_;
+  Linear<T> token_head_;
+  Q quantizer_;
+  G latent_;
+  C coupling_;
+};
+
+// ------------------------------------------------------------------------------------------------ LatentOnly
+template <class GC>
+struct LatentOnlyConfig {
+  Index d_model = 256;
+  Index latent_dim = 256;  // Table 3: "latent dimension = 256"
+  GC latent = detail::latent_config<GC>(256, 256);
+
+  static LatentOnlyConfig make(Index d_model_, Index latent_dim_ = 256) {
+    LatentOnlyConfig c;
+    c.d_model = d_model_;
+    c.latent_dim = latent_dim_;
+    c.latent = detail::latent_config<GC>(d_model_, latent_dim_);
+    return c;
+  }
+};
+
+template <class G>
+class LatentOnly {
+  using T = typename detail::scalar_or<G, float>::type;
+  FCM_REPR_CHECK_LATENT("fcm::LatentOnly", G, T);
+
+ public:
+  using Scalar = T;
+  using LatentType = G;
+  using Config = LatentOnlyConfig<detail::config_t<G>>;
+  using LatentStats = std::remove_cvref_t<decltype(std::declval<const G&>().forward(
+      std::declval<const Matrix<T>&>(), std::declval<const Padding&>(), std::declval<Rng*>(),
+      std::declval<typename G::Context*>()))>;
+  using Output = RepresentationOutput<T, NoQuantizer, LatentStats>;
+
+  struct Context {
+    typename G::Context latent;
+    Padding pad;
+  };
+
+  explicit LatentOnly(const Config& cfg = {}) : cfg_(cfg), latent_(cfg.latent) {
+    detail::require_reported("LatentOnly", "the latent branch's input width", detail::latent_in_dim(latent_), cfg.d_model);
+    detail::require_reported("LatentOnly", "the latent branch's output width", detail::latent_out_dim(latent_),
+                             cfg.latent_dim);
+  }
+
+  Output forward(const Matrix<T>& h, const Padding& pad, Rng* rng, Context* ctx = nullptr) const {
+    require_shape("LatentOnly.forward h", h.rows(), h.cols(), -1, cfg_.d_model);
+    pad.check_rows("LatentOnly.forward h", h.rows());
+    Output out;
+    out.latent = latent_.forward(h, pad, rng, ctx ? &ctx->latent : nullptr);
+    out.z = out.latent.z_c;
+    require_shape("LatentOnly.forward latent output", out.z.rows(), out.z.cols(), h.rows(), cfg_.latent_dim);
+    zero_padding(out.z, pad);
+    out.kl = static_cast<T>(out.latent.kl);
+    if (ctx) ctx->pad = pad;
+    return out;
+  }
+
+  Matrix<T> backward(const Context& ctx, const Matrix<T>& dz, const LossWeights& w = {}) {
+    require_shape("LatentOnly.backward dz", dz.rows(), dz.cols(), ctx.pad.rows(), cfg_.latent_dim);
+    Matrix<T> g = dz;
+    zero_padding(g, ctx.pad);
+    return latent_.backward(ctx.latent, g, w.kl);
+  }
+
+  // No codebook: nothing to update (kept so that all three rows of Table 3 train through the same loop).
+  void update_codebook(const Context&, Rng&) {}
+
+  template <class F>
+  void visit_parameters(F&& f, const std::string& prefix = "") {
+    latent_.visit_parameters(f, prefix + "latent.");
+  }
+
+  const Config& config() const { return cfg_; }
+  Index in_dim() const { return cfg_.d_model; }
+  Index out_dim() const { return cfg_.latent_dim; }
+  G& latent() { return latent_; }
+
+ private:
+  Config cfg_;
+  G latent_;
+};
+
+// ------------------------------------------------------------------------------------------------ TokenOnly
+template <class QC>
+struct TokenOnlyConfig {
+  Index d_model = 256;
+  Index token_dim = 256;  // Table 3: "token dimension = 256"
+  QC quantizer = detail::quantizer_config<QC>(256);
+
+  static TokenOnlyConfig make(Index d_model_, Index token_dim_ = 256) {
+    TokenOnlyConfig c;
+    c.d_model = d_model_;
+    c.token_dim = token_dim_;
+    c.quantizer = detail::quantizer_config<QC>(token_dim_);
+    return c;
+  }
+};
+
+template <class Q>
+class TokenOnly {
+  using T = typename detail::scalar_or<Q, float>::type;
+  FCM_REPR_CHECK_QUANTIZER("fcm::TokenOnly", Q, T);
+
+ public:
+  using Scalar = T;
+  using QuantizerType = Q;
+  using Config = TokenOnlyConfig<detail::config_t<Q>>;
+  using QuantizerStats = std::remove_cvref_t<decltype(std::declval<const Q&>().forward(
+      std::declval<const Matrix<T>&>(), std::declval<const Padding&>(), std::declval<Rng*>(),
+      std::declval<typename Q::Context*>()))>;
+  using Output = RepresentationOutput<T, QuantizerStats, NoLatentBranch>;
+
+  struct Context {
+    typename Linear<T>::Context token_head;
+    typename Q::Context quantizer;
+    Padding pad;
+  };
+
+  explicit TokenOnly(const Config& cfg = {})
+      : cfg_(cfg), token_head_(LinearConfig{cfg.d_model, cfg.token_dim}), quantizer_(cfg.quantizer) {
+    detail::require_reported("TokenOnly", "the quantizer's code_dim", detail::quantizer_code_dim(quantizer_),
+                             cfg.token_dim);
+  }
+
+  Output forward(const Matrix<T>& h, const Padding& pad, Rng* rng, Context* ctx = nullptr) const {
+    require_shape("TokenOnly.forward h", h.rows(), h.cols(), -1, cfg_.d_model);
+    pad.check_rows("TokenOnly.forward h", h.rows());
+    Output out;
+    const Matrix<T> z_e = token_head_.forward(h, ctx ? &ctx->token_head : nullptr);
+    out.quantizer = quantizer_.forward(z_e, pad, rng, ctx ? &ctx->quantizer : nullptr);
+    out.z = out.quantizer.z_q;
+    require_shape("TokenOnly.forward quantizer output", out.z.rows(), out.z.cols(), h.rows(), cfg_.token_dim);
+    zero_padding(out.z, pad);
+    out.commit = static_cast<T>(out.quantizer.commit_loss);
+    if (ctx) ctx->pad = pad;
+    return out;
+  }
+
+  Matrix<T> backward(const Context& ctx, const Matrix<T>& dz, const LossWeights& w = {}) {
+    require_shape("TokenOnly.backward dz", dz.rows(), dz.cols(), ctx.pad.rows(), cfg_.token_dim);
+    Matrix<T> g = dz;
+    zero_padding(g, ctx.pad);
+    return token_head_.backward(ctx.token_head, quantizer_.backward(ctx.quantizer, g, w.commit));
+  }
+
+  decltype(auto) update_codebook(const Context& ctx, Rng& rng) { return quantizer_.update_codebook(ctx.quantizer, rng); }
+
+  template <class F>
+  void visit_parameters(F&& f, const std::string& prefix = "") {
+    token_head_.visit_parameters(f, prefix + "token_head.");
+    quantizer_.visit_parameters(f, prefix + "quantizer.");
+  }
+
+  const Config& config() const { return cfg_; }
+  Index in_dim() const { return cfg_.d_model; }
+  Index out_dim() const { return cfg_.token_dim; }
+  Linear<T>& token_head() { return token_head_; }
+  Q& quantizer() { return quantizer_; }
+
+ private:
+  Config cfg_;
+  Linear<T> token_head_;
+  Q quantizer_;
+};
+
+// ------------------------------------------------------------------------------------------------ Table 3
+// The three representation rows of Table 3 ("Token" of the text, "Latent", "Hybrid") with the library's
+// components. The codebook keeps MultiScaleRvqConfig's 1024 x scales {8,4,2,1}; Table 3's VQ-config rows
+// (1024 or 512 codes) are a change of config.quantizer.codebook_size.
+template <class T>
+using HybridRepr = Hybrid<MultiScaleRvq<T>, GaussianBranch<T>, ResidualMlpCoupling<T>>;
+template <class T>
+using LatentOnlyRepr = LatentOnly<GaussianBranch<T>>;
+template <class T>
+using TokenOnlyRepr = TokenOnly<MultiScaleRvq<T>>;
+
+template <class T>
+typename HybridRepr<T>::Config table3_hybrid_config(Index d_model = 256) {
+  return HybridRepr<T>::Config::make(d_model, 64, 192);
+}
+template <class T>
+typename LatentOnlyRepr<T>::Config table3_latent_only_config(Index d_model = 256) {
+  return LatentOnlyRepr<T>::Config::make(d_model, 256);
+}
+template <class T>
+typename TokenOnlyRepr<T>::Config table3_token_only_config(Index d_model = 256) {
+  return TokenOnlyRepr<T>::Config::make(d_model, 256);
+}
+
+}  // namespace fcm
