@@ -511,7 +511,7 @@ TEST_CASE("Padded rows are inert in every representation", "[repr][compose]") {
   }
 }
 
-TEST_CASE("update_codebook reaches the quantiser; LatentOnly has nothing to update", "[repr][compose]") {
+TEST_CASE("update_codebook reaches the quantiser, and LatentOnly has nothing to update", "[repr][compose]") {
   const Padding pad = Padding::full(2, 4);
   const Matrix<double> h = random_matrix(8, kModel, 91);
   auto cfg = HybridD::Config::make(kModel, kTok, kLat);
