@@ -1,7 +1,12 @@
 find_package(benchmark REQUIRED)
 
 # Benchmarks are always optimised, whatever the build type of the rest, so figures stay comparable.
-add_executable(fcm_bench bench_layers.cpp)
-target_link_libraries(fcm_bench PRIVATE fcm::fcm fcm_build_flags benchmark::benchmark_main)
-target_compile_options(fcm_bench PRIVATE -O3)
-target_compile_definitions(fcm_bench PRIVATE NDEBUG)
+function(fcm_add_benchmark target source)
+  add_executable(${target} ${source})
+  target_link_libraries(${target} PRIVATE fcm::fcm fcm_build_flags benchmark::benchmark_main)
+  target_compile_options(${target} PRIVATE -O3)
+  target_compile_definitions(${target} PRIVATE NDEBUG)
+endfunction()
+
+fcm_add_benchmark(fcm_bench bench_layers.cpp)       # every layer at the paper's shapes + the GEMM baseline
+fcm_add_benchmark(fcm_bench_repr bench_repr.cpp)    # encoder / decoder forward and backward

@@ -12,4 +12,5 @@
 #include "fcm/motion.hpp"
 #include "fcm/nn.hpp"
 #include "fcm/optim.hpp"
+#include "fcm/repr.hpp"
 #include "fcm/viz/html_viewer.hpp"

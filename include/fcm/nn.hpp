@@ -13,3 +13,4 @@
 #include "fcm/nn/norm.hpp"
 #include "fcm/nn/pooling.hpp"
 #include "fcm/nn/resample.hpp"
+#include "fcm/nn/transformer.hpp"
