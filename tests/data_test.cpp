@@ -10,6 +10,8 @@
 
 #include <catch2/catch.hpp>
 
+#include "support/temp_dir.hpp"
+
 #include <unistd.h>
 
 #include <algorithm>
@@ -35,20 +37,10 @@ using namespace fcm::data;
 
 namespace {
 
-struct TempDir {
-  fs::path path;
-  TempDir() {
-    static std::atomic<int> n{0};
-    path = fs::temp_directory_path() / ("fcm-data-test-" + std::to_string(::getpid()) + "-" + std::to_string(n++));
-    fs::remove_all(path);
-    fs::create_directories(path);
-  }
-  ~TempDir() {
-    std::error_code ec;
-    fs::remove_all(path, ec);
-  }
-  fs::path operator/(const std::string& name) const { return path / name; }
+struct TempDir : fcm::test::TempDir {
+  TempDir() : fcm::test::TempDir("fcm-data-test") {}
 };
+
 
 void write_text(const fs::path& p, const std::string& text) {
   fs::create_directories(p.parent_path());

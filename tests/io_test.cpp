@@ -9,6 +9,8 @@
 
 #include <catch2/catch.hpp>
 
+#include "support/temp_dir.hpp"
+
 #include <unistd.h>
 
 #include <atomic>
@@ -31,26 +33,10 @@ using fcm::Matrix;
 
 namespace {
 
-// A fresh directory per test, removed afterwards.
-struct TempDir {
-  fs::path path;
-  TempDir() {
-    static std::atomic<int> n{0};
-    path = fs::temp_directory_path() / ("fcm-io-test-" + std::to_string(::getpid()) + "-" + std::to_string(n++));
-    fs::remove_all(path);
-    fs::create_directories(path);
-  }
-  ~TempDir() {
-    std::error_code ec;
-    fs::remove_all(path, ec);
-  }
-  fs::path operator/(const std::string& name) const { return path / name; }
-  std::vector<std::string> entries() const {
-    std::vector<std::string> out;
-    for (const auto& e : fs::directory_iterator(path)) out.push_back(e.path().filename().string());
-    return out;
-  }
+struct TempDir : fcm::test::TempDir {
+  TempDir() : fcm::test::TempDir("fcm-io-test") {}
 };
+
 
 void write_bytes(const fs::path& p, const std::string& bytes) {
   std::ofstream f(p, std::ios::binary);
@@ -475,7 +461,7 @@ TEST_CASE("write_safetensors refuses inconsistent tensors and leaves nothing beh
   f.tensors.clear();
   f.tensors["__metadata__"] = fcm::TensorBytes::from_matrix(Matrix<float>::Ones(1, 1), DType::F32);
   CHECK_THROWS_AS(fcm::write_safetensors(dir / "x.safetensors", f), fcm::ShapeError);
-  CHECK(dir.entries().empty());
+  CHECK(dir.entry_names().empty());
 }
 
 // ---- module checkpoints ---------------------------------------------------------------------------------
@@ -614,7 +600,7 @@ TEST_CASE("load_module is strict: missing, unexpected, mis-shaped and non-finite
     m.fc2().bias().value(0, 1) = 3.4e38f;  // finite in float, inf in bf16
     CHECK_THAT(format_error([&] { fcm::save_module<float>(p, m, {DType::BF16, {}}); }), Contains("tensor 'fc2.bias'"));
     CHECK(fcm::read_file_bytes(p) == old);
-    CHECK(dir.entries() == std::vector<std::string>{"ck.safetensors"});
+    CHECK(dir.entry_names() == std::vector<std::string>{"ck.safetensors"});
   }
 }
 
@@ -684,7 +670,7 @@ TEST_CASE("npy round trips Matrix and N-d arrays exactly, atomically", "[io][npy
   CHECK(s.matrix.rows() == 1);
   CHECK(s.matrix(0, 0) == 2.5);
   CHECK_THROWS_AS(fcm::save_npy(dir / "x.npy", b, {7}), fcm::ShapeError);
-  CHECK(dir.entries().size() == 4);  // no temporaries left
+  CHECK(dir.entry_names().size() == 4);  // no temporaries left
 }
 
 TEST_CASE("npy reads numpy-made files: dtypes, 0-d, versions 2 and 3, a long header", "[io][npy][parity]") {
@@ -823,16 +809,16 @@ TEST_CASE("a failed write leaves no file at the destination and no temporary fil
       throw std::runtime_error("interrupted");
     } catch (const std::runtime_error&) {
     }
-    CHECK(dir.entries().empty());
+    CHECK(dir.entry_names().empty());
   }
   SECTION("the rename fails (the destination is a directory): the temporary file is removed") {
     const fs::path dest = dir / "taken";
     fs::create_directory(dest);
     CHECK_THROWS_AS(fcm::write_safetensors(dest, f), fcm::IoError);
     CHECK(fs::is_directory(dest));
-    CHECK(dir.entries() == std::vector<std::string>{"taken"});
+    CHECK(dir.entry_names() == std::vector<std::string>{"taken"});
     CHECK_THROWS_AS(fcm::save_npy(dest, Matrix<float>::Ones(1, 1)), fcm::IoError);
-    CHECK(dir.entries() == std::vector<std::string>{"taken"});
+    CHECK(dir.entry_names() == std::vector<std::string>{"taken"});
   }
   SECTION("the directory does not exist") {
     try {
@@ -841,13 +827,13 @@ TEST_CASE("a failed write leaves no file at the destination and no temporary fil
     } catch (const fcm::IoError& e) {
       CHECK_THAT(std::string(e.what()), Contains("x.safetensors"));
     }
-    CHECK(dir.entries().empty());
+    CHECK(dir.entry_names().empty());
   }
   SECTION("a successful write replaces the old file whole") {
     const fs::path dest = dir / "w.safetensors";
     fcm::write_file_atomically(dest, "old contents");
     fcm::write_safetensors(dest, f);
     CHECK(fcm::read_safetensors(dest).tensors.at("w").values<float>() == std::vector<float>(4, 1.0f));
-    CHECK(dir.entries() == std::vector<std::string>{"w.safetensors"});
+    CHECK(dir.entry_names() == std::vector<std::string>{"w.safetensors"});
   }
 }

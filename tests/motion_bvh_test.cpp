@@ -11,6 +11,8 @@
 
 #include <catch2/catch.hpp>
 
+#include "support/temp_dir.hpp"
+
 #include <Eigen/Geometry>
 
 #include <unistd.h>
@@ -36,21 +38,10 @@ using namespace fcm::motion;
 
 namespace {
 
-struct TempDir {
-  fs::path path;
-  TempDir() {
-    static std::atomic<int> n{0};
-    path = fs::temp_directory_path() / ("fcm-bvh-test-" + std::to_string(::getpid()) + "-" + std::to_string(n++));
-    fs::remove_all(path);
-    fs::create_directories(path);
-  }
-  ~TempDir() {
-    std::error_code ec;
-    fs::remove_all(path, ec);
-  }
-  fs::path operator/(const std::string& name) const { return path / name; }
-  size_t entries() const { return static_cast<size_t>(std::distance(fs::directory_iterator(path), fs::directory_iterator())); }
+struct TempDir : fcm::test::TempDir {
+  TempDir() : fcm::test::TempDir("fcm-bvh-test") {}
 };
+
 
 void write_text(const fs::path& p, const std::string& s) {
   std::ofstream f(p, std::ios::binary);
@@ -388,7 +379,7 @@ TEST_CASE("BVH writer round-trips exactly, formats fixed decimals, and writes at
   const fs::path out = dir / "out.bvh";
   write_bvh(out, b);
   CHECK(read_bvh(out).motion == b.motion);
-  CHECK(dir.entries() == 1);
+  CHECK(dir.entry_count() == 1);
   // Invalid content is rejected before anything is written: the old file stays, no temporary remains.
   Bvh bad = b;
   bad.motion(0, 2) = std::nan("");
@@ -403,7 +394,7 @@ TEST_CASE("BVH writer round-trips exactly, formats fixed decimals, and writes at
   bad.joints[0].name = "two  spaces";
   CHECK_THROWS_AS(write_bvh(out, bad), std::invalid_argument);
   CHECK(read_bvh(out).motion == b.motion);
-  CHECK(dir.entries() == 1);
+  CHECK(dir.entry_count() == 1);
   CHECK_THROWS_AS(write_bvh(dir / "no-such-dir" / "x.bvh", b), fcm::IoError);
 }
 
@@ -694,10 +685,10 @@ TEST_CASE("Export rejects bad input and writes nothing", "[bvh][export]") {
   bad.fps = 0;
   CHECK_THROWS_AS(smpl22_to_bvh(j, bad), std::invalid_argument);
   CHECK_THROWS_AS(write_smpl22_bvh(dir / "x.bvh", nan), std::invalid_argument);
-  CHECK(dir.entries() == 0);
+  CHECK(dir.entry_count() == 0);
   write_smpl22_bvh(dir / "x.bvh", j);
   CHECK(read_bvh(dir / "x.bvh").frames() == 5);
-  CHECK(dir.entries() == 1);
+  CHECK(dir.entry_count() == 1);
 }
 
 // Blender is an optional peer (Debian package `blender`, ~190 MB with blender-data). Without it this case
