@@ -4,6 +4,16 @@
 //   flowcomotion convert --to {joints|features|bvh} [--skeleton {bandai|cmu|smpl22}] [--target-skeleton J.npy]
 //                        [--fps F] IN OUT
 //   flowcomotion view IN [--skeleton ...] [--fps F] [--caption TEXT] -o OUT.html
+//   flowcomotion train --stage {1|2} --config FILE --data DIR --out DIR [--resume]
+//   flowcomotion reconstruct --model DIR [--skeleton ...] IN OUT.npy
+//
+// train: representation stage 1 (encoder + representation + decoder) or 2 (decoder fine-tuning, stage 1's
+// model from OUT/stage1) on the training split of a Bandai-Namco data root DIR (dataset-1/, dataset-2/);
+// features are cached in OUT/cache. OUT gets config.json, Mean.npy / Std.npy (statistics of the stage 1
+// training features), stageN/{model,optimizer}.safetensors and stageN/log.csv; progress goes to stderr.
+// --resume continues stage N bit-exactly from its checkpoint. reconstruct: encodes and decodes IN (a .bvh
+// with --skeleton, joints or features .npy) with OUT's stage 2 model (stage 1 if there is none) and writes
+// the recovered joints (T', 22, 3), T' = the number of feature frames (one fewer than joint frames).
 //
 // Inputs, told apart by extension and then by shape:
 //   IN.bvh                 motion capture, imported through the named skeleton preset (required) into SMPL-22
@@ -40,18 +50,23 @@
 // temporary file, and an existing OUT keeps its old contents.
 #include <CLI/CLI.hpp>
 
+#include "fcm/data/bandai.hpp"
+#include "fcm/data/cache.hpp"
 #include "fcm/io/npy.hpp"
 #include "fcm/motion/bvh.hpp"
 #include "fcm/motion/bvh_export.hpp"
 #include "fcm/motion/bvh_map.hpp"
 #include "fcm/motion/features.hpp"
 #include "fcm/motion/skeleton.hpp"
+#include "fcm/train/config.hpp"
+#include "fcm/train/trainer.hpp"
 #include "fcm/viz/html_viewer.hpp"
 
 #include <algorithm>
 #include <cmath>
 #include <exception>
 #include <filesystem>
+#include <fstream>
 #include <iostream>
 #include <optional>
 #include <stdexcept>
@@ -280,6 +295,188 @@ void run_view(const ViewArgs& a) {
 }
 
 // One line, whatever the message holds.
+// ---- train / reconstruct ---------------------------------------------------------------------------------
+// A run directory OUT holds config.json (the full configuration, written by stage 1), Mean.npy / Std.npy (the
+// per-dimension statistics of stage 1's training features; the feature bias is applied on load),
+// cache/ (FeatureCache entries), and stage1/, stage2/ with model.safetensors, optimizer.safetensors, log.csv.
+
+constexpr const char* kFeatureCodeVersion = "bandai-features-1";
+
+struct TrainArgs {
+  int stage = 1;
+  std::string config, data, out;
+  bool resume = false;
+};
+
+fcm::motion::Normalizer run_normalizer(const fs::path& out, double feat_bias) {
+  return fcm::motion::Normalizer::load(out / "Mean.npy", out / "Std.npy").with_feature_bias(feat_bias);
+}
+
+// Mean and std of every feature dimension over all frames of the dataset (how HumanML3D's Mean.npy / Std.npy
+// are made), the std floored so a constant dimension does not divide by 0.
+void write_statistics(const fs::path& out, const fcm::data::BandaiDataset& ds) {
+  const Index D = motion::kFeatureDim;
+  Eigen::RowVectorXd sum = Eigen::RowVectorXd::Zero(D), sq = Eigen::RowVectorXd::Zero(D);
+  double n = 0;
+  for (size_t i = 0; i < ds.size(); ++i) {
+    const Matrix<double> m = ds.motion(i).cast<double>();
+    sum += m.colwise().sum();
+    sq += m.array().square().matrix().colwise().sum();
+    n += static_cast<double>(m.rows());
+  }
+  const Eigen::RowVectorXd mean = sum / n;
+  Eigen::RowVectorXd var = sq / n - mean.array().square().matrix();
+  Matrix<float> mf(1, D), sf(1, D);
+  for (Index d = 0; d < D; ++d) {
+    mf(0, d) = static_cast<float>(mean(d));
+    sf(0, d) = static_cast<float>(std::max(std::sqrt(std::max(var(d), 0.0)), 1e-3));
+  }
+  fcm::save_npy((out / "Mean.npy").string(), mf, {D});
+  fcm::save_npy((out / "Std.npy").string(), sf, {D});
+}
+
+template <class R>
+void train_with(const fcm::train::TrainConfig& cfg, const TrainArgs& a, const fcm::data::BandaiDataset& ds) {
+  namespace tr = fcm::train;
+  const fs::path out = a.out, stage_dir = out / ("stage" + std::to_string(a.stage));
+  if (a.stage == 1 && !a.resume) write_statistics(out, ds);
+  const motion::Normalizer norm = run_normalizer(out, cfg.data.feat_bias);
+  fcm::data::BatchConfig bc;
+  bc.batch_size = cfg.data.batch_size;
+  bc.bucket_width = cfg.data.bucket_width;
+  bc.crop.max_length = cfg.data.max_length;
+  bc.seed = fcm::data::seed_of(cfg.seed, static_cast<std::uint64_t>(a.stage));
+  const fcm::data::Batcher<fcm::data::BandaiDataset> batcher(ds, bc, &norm);
+  const fcm::KinematicLoss<float> loss(a.stage == 1 ? cfg.loss.stage1 : cfg.loss.stage2, norm);
+  tr::Autoencoder<R> model(cfg.model);
+  fcm::initialize<float>(model, cfg.seed);
+  if (a.stage == 2 && !a.resume) fcm::load_module<float>(out / "stage1" / "model.safetensors", model);
+  tr::Trainer<R, fcm::data::BandaiDataset> trainer(cfg, a.stage, model, batcher, loss);
+  if (a.resume) trainer.load(stage_dir);
+  fs::create_directories(stage_dir);
+  std::ofstream csv(stage_dir / "log.csv", a.resume ? std::ios::app : std::ios::trunc);
+  if (!csv) throw fcm::IoError((stage_dir / "log.csv").string() + ": cannot open for writing");
+  csv.seekp(0, std::ios::end);
+  trainer.set_log(&csv);
+  trainer.set_progress(&std::cerr);
+  trainer.run(cfg.optim.steps, stage_dir);
+}
+
+void run_train(const TrainArgs& a) {
+  namespace tr = fcm::train;
+  const tr::TrainConfig cfg = tr::load_config(a.config);
+  const fs::path out = a.out, stage_dir = out / ("stage" + std::to_string(a.stage));
+  if (!fs::is_directory(a.data)) throw UsageError("--data " + a.data + ": not a directory");
+  if (a.resume && !fs::exists(stage_dir / "model.safetensors"))
+    throw UsageError("--resume: no checkpoint in " + stage_dir.string());
+  if (!a.resume && fs::exists(stage_dir / "model.safetensors"))
+    throw UsageError(stage_dir.string() + " already holds a checkpoint (pass --resume to continue it)");
+  if (a.stage == 2 && !fs::exists(out / "stage1" / "model.safetensors"))
+    throw UsageError("--stage 2 needs stage 1's model in " + (out / "stage1").string() + " (run --stage 1 first)");
+  if (a.stage == 2 || a.resume) {
+    // The run's model must be the one the earlier stage trained: compare with the recorded configuration.
+    const tr::TrainConfig recorded = tr::load_config(out / "config.json");
+    if (tr::to_json(recorded)["model"] != tr::to_json(cfg)["model"] ||
+        recorded.representation != cfg.representation)
+      throw UsageError("--config " + a.config + ": the model differs from the one recorded in " +
+                       (out / "config.json").string());
+  }
+  std::vector<fcm::data::BandaiClip> clips =
+      fcm::data::bandai_subset(fcm::data::list_bandai_corpus(a.data), fcm::data::Split::train);
+  if (cfg.data.max_clips > 0 && static_cast<Index>(clips.size()) > cfg.data.max_clips)
+    clips.resize(static_cast<size_t>(cfg.data.max_clips));
+  if (clips.empty()) throw fcm::FormatError("--data " + a.data + ": no training clips found");
+  fs::create_directories(out);
+  if (a.stage == 1 && !a.resume) fcm::write_file_atomically(out / "config.json", tr::to_json(cfg).dump(2) + "\n");
+  fcm::data::FeatureCache cache({out / "cache", "bandai", "fps=20;target=frame0", kFeatureCodeVersion},
+                                [](const fs::path& p) { return tr::bandai_clip_features(p); });
+  std::cerr << "flowcomotion: loading " << clips.size() << " clips" << std::endl;
+  const fcm::data::BandaiDataset ds(clips, cache.as_processor(), fcm::data::BandaiDatasetConfig{0, 16, 4});
+  switch (cfg.representation) {
+    case tr::RepresentationKind::Hybrid: train_with<fcm::HybridRepr<float>>(cfg, a, ds); break;
+    case tr::RepresentationKind::Latent: train_with<fcm::LatentOnlyRepr<float>>(cfg, a, ds); break;
+    case tr::RepresentationKind::Token: train_with<fcm::TokenOnlyRepr<float>>(cfg, a, ds); break;
+  }
+}
+
+struct ReconstructArgs {
+  std::string model, in, out;
+  std::optional<std::string> skeleton;
+};
+
+template <class R>
+Matrix<double> reconstruct_with(const fcm::train::TrainConfig& cfg, const fs::path& model_file,
+                                const motion::Normalizer& norm, const Matrix<double>& features) {
+  fcm::train::Autoencoder<R> model(cfg.model);
+  fcm::load_module<float>(model_file, model);
+  // Windows of max_length frames, one batch; a last window shorter than the encoder's minimum is taken
+  // from the end so that it still has enough frames, and only its new rows are kept.
+  const Index T = features.rows(), W = cfg.data.max_length, minf = fcm::kVaeMinFrames;
+  if (T < minf) throw fcm::FormatError("the input has " + std::to_string(T) + " feature frames, needs at least " + std::to_string(minf));
+  std::vector<Index> starts, lengths;
+  for (Index s = 0; s < T; s += W) {
+    const Index len = std::min(W, T - s);
+    if (len < minf) {
+      starts.push_back(T - minf);
+      lengths.push_back(minf);
+    } else {
+      starts.push_back(s);
+      lengths.push_back(len);
+    }
+  }
+  const Index B = static_cast<Index>(starts.size()), P = *std::max_element(lengths.begin(), lengths.end());
+  Matrix<float> x = Matrix<float>::Zero(B * P, motion::kFeatureDim);
+  for (Index b = 0; b < B; ++b) {
+    auto rows = x.middleRows(b * P, lengths[b]);
+    rows = features.middleRows(starts[b], lengths[b]).cast<float>();
+    norm.normalize(rows);
+  }
+  const fcm::Padding pad(P, lengths);
+  Matrix<float> y = model.reconstruct(x, pad);
+  Matrix<double> outf(T, motion::kFeatureDim);
+  for (Index b = 0; b < B; ++b) {
+    Matrix<double> rows = y.middleRows(b * P, lengths[b]).cast<double>();
+    norm.denormalize(rows);
+    const Index from = b * W;  // this window's first new frame
+    outf.middleRows(from, T - from < lengths[b] ? T - from : lengths[b]) =
+        rows.bottomRows(T - from < lengths[b] ? T - from : lengths[b]);
+  }
+  return outf;
+}
+
+void run_reconstruct(const ReconstructArgs& a) {
+  namespace tr = fcm::train;
+  check_output(a.out, ".npy", "joints");
+  const fs::path dir = a.model;
+  if (!fs::is_directory(dir)) throw UsageError("--model " + a.model + ": not a directory");
+  const tr::TrainConfig cfg = tr::load_config(dir / "config.json");
+  fs::path model_file = dir / "stage2" / "model.safetensors";
+  if (!fs::exists(model_file)) model_file = dir / "stage1" / "model.safetensors";
+  if (!fs::exists(model_file)) throw fcm::IoError("--model " + a.model + ": no stage2/ or stage1/model.safetensors");
+  const motion::Normalizer norm = run_normalizer(dir, cfg.data.feat_bias);
+  const Motion m = read_motion(a.in, a.skeleton, std::nullopt);
+  Matrix<double> features;
+  if (m.is_features) {
+    features = m.values;
+  } else {
+    if (m.values.rows() < 2) throw fcm::FormatError(a.in + ": needs at least 2 frames of joints");
+    Matrix<double> target(motion::kNumJoints, 3);
+    for (int j = 0; j < motion::kNumJoints; ++j) target.row(j) = m.values.row(0).segment(3 * j, 3);
+    try {
+      features = motion::process_motion(m.values, target).features;
+    } catch (const std::invalid_argument& e) {
+      throw std::invalid_argument(a.in + ": cannot compute features: " + e.what());
+    }
+  }
+  Matrix<double> rec;
+  switch (cfg.representation) {
+    case tr::RepresentationKind::Hybrid: rec = reconstruct_with<fcm::HybridRepr<float>>(cfg, model_file, norm, features); break;
+    case tr::RepresentationKind::Latent: rec = reconstruct_with<fcm::LatentOnlyRepr<float>>(cfg, model_file, norm, features); break;
+    case tr::RepresentationKind::Token: rec = reconstruct_with<fcm::TokenOnlyRepr<float>>(cfg, model_file, norm, features); break;
+  }
+  write_joints_npy(a.out, motion::recover_from_ric(rec));
+}
+
 std::string one_line(std::string s) {
   for (char& c : s)
     if (c == '\n' || c == '\r') c = ' ';
@@ -295,7 +492,8 @@ int fail(const std::string& message, int code) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  CLI::App app{"flowcomotion: convert motions between BVH, SMPL-22 joints and HumanML3D features, and view them",
+  CLI::App app{"flowcomotion: convert motions between BVH, SMPL-22 joints and HumanML3D features, view them, train the "
+               "motion representation and reconstruct motions with it",
                "flowcomotion"};
   app.set_version_flag("--version", std::string("flowcomotion ") + FCM_TOOL_VERSION);
   app.require_subcommand(1);
@@ -346,9 +544,31 @@ int main(int argc, char** argv) {
   viewer->add_option("--caption", view.caption, "text shown above the figure");
   viewer->add_option("-o,--output", view.out, "output .html file")->required();
 
+  TrainArgs train_args;
+  CLI::App* train = app.add_subcommand("train", "train representation stage 1 or 2 on a Bandai-Namco data root");
+  train->add_option("--stage", train_args.stage, "1: encoder, representation and decoder; 2: decoder fine-tuning")
+      ->required()
+      ->check(CLI::IsMember({1, 2}));
+  train->add_option("--config", train_args.config, "JSON training configuration (see configs/tiny.json)")->required();
+  train->add_option("--data", train_args.data, "data root holding dataset-1/ and dataset-2/")->required();
+  train->add_option("--out", train_args.out, "run directory (config, statistics, cache, checkpoints, logs)")->required();
+  train->add_flag("--resume", train_args.resume, "continue the stage from its checkpoint in OUT");
+
+  ReconstructArgs rec_args;
+  std::string rec_skeleton;
+  CLI::App* reconstruct = app.add_subcommand("reconstruct", "encode and decode IN with a trained model; write joints");
+  reconstruct->add_option("--model", rec_args.model, "run directory written by flowcomotion train")->required();
+  CLI::Option* rec_skel_opt = reconstruct->add_option("--skeleton", rec_skeleton, "skeleton preset of a .bvh input")
+                                  ->check(CLI::IsMember(skeletons));
+  reconstruct->add_option("IN", rec_args.in, "input: .bvh, or .npy of shape (T, 22, 3) or (T, 263)")->required();
+  reconstruct->add_option("OUT", rec_args.out, "output joints .npy of shape (T, 22, 3)")->required();
+
   // CLI11 would call an unknown command "A subcommand is required"; name it instead.
-  if (argc > 1 && argv[1][0] != '-' && std::string(argv[1]) != "convert" && std::string(argv[1]) != "view")
-    return fail("unknown command '" + std::string(argv[1]) + "' (expected convert or view; see flowcomotion --help)", 2);
+  if (argc > 1 && argv[1][0] != '-' && std::string(argv[1]) != "convert" && std::string(argv[1]) != "view" &&
+      std::string(argv[1]) != "train" && std::string(argv[1]) != "reconstruct")
+    return fail("unknown command '" + std::string(argv[1]) +
+                    "' (expected convert, view, train or reconstruct; see flowcomotion --help)",
+                2);
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp& e) {
@@ -360,6 +580,8 @@ int main(int argc, char** argv) {
   } catch (const CLI::ParseError& e) {
     const std::string help = convert->parsed() ? "flowcomotion convert --help"
                              : viewer->parsed() ? "flowcomotion view --help"
+                             : train->parsed() ? "flowcomotion train --help"
+                             : reconstruct->parsed() ? "flowcomotion reconstruct --help"
                                                 : "flowcomotion --help";
     return fail(std::string(e.what()) + " (see " + help + ")", 2);
   }
@@ -370,6 +592,11 @@ int main(int argc, char** argv) {
       if (*conv_target_opt) conv.target_skeleton = conv_target;
       if (*conv_fps_opt) conv.fps = conv_fps;
       run_convert(conv);
+    } else if (train->parsed()) {
+      run_train(train_args);
+    } else if (reconstruct->parsed()) {
+      if (*rec_skel_opt) rec_args.skeleton = rec_skeleton;
+      run_reconstruct(rec_args);
     } else {
       if (*view_skel_opt) view.skeleton = view_skeleton;
       if (*view_fps_opt) view.fps = view_fps;

@@ -6,6 +6,11 @@ include(Catch)
 file(GLOB FCM_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cpp)
 add_executable(fcm_tests ${FCM_TEST_SOURCES} odr_second_tu.cpp)
 target_link_libraries(fcm_tests PRIVATE fcm::fcm fcm_build_flags Catch2::Catch2WithMain)
+# The tests are small and compile-bound: at -O1 each translation unit builds in about half the time of -O3,
+# and the suite still runs in seconds. Set FCM_TEST_OPT_FLAGS to "" to test at the build type's level.
+set(FCM_TEST_OPT_FLAGS "-O1" CACHE STRING "Optimisation flags appended for the test executable")
+separate_arguments(fcm_test_opt UNIX_COMMAND "${FCM_TEST_OPT_FLAGS}")
+target_compile_options(fcm_tests PRIVATE ${fcm_test_opt})
 # Real data and golden outputs live outside the project (../shared when run here and in CI); the environment
 # variables FCM_DATA_DIR / FCM_GOLDEN_DIR override these at run time (tests/support/paths.hpp).
 set(FCM_DATA_DIR "${PROJECT_SOURCE_DIR}/../shared/data" CACHE PATH "Motion data for the tests")

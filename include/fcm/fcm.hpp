@@ -13,4 +13,5 @@
 #include "fcm/nn.hpp"
 #include "fcm/optim.hpp"
 #include "fcm/repr.hpp"
+#include "fcm/train.hpp"
 #include "fcm/viz/html_viewer.hpp"

@@ -1,0 +1,242 @@
+// Representation training (stages 1 and 2): config parsing, loss going down on real Bandai-Namco clips,
+// stage 2's freezing, and bit-exact resume from a checkpoint.
+#include <catch2/catch.hpp>
+
+#include "fcm/data/bandai.hpp"
+#include "fcm/train/config.hpp"
+#include "fcm/train/trainer.hpp"
+#include "support/paths.hpp"
+
+#include <filesystem>
+#include <memory>
+#include <sstream>
+
+#include <unistd.h>
+
+namespace fs = std::filesystem;
+using namespace fcm;
+using namespace fcm::train;
+
+namespace {
+
+TrainConfig tiny_config() {
+  TrainConfig c;
+  c.seed = 7;
+  c.model.d_model = 16;
+  c.model.layers = 1;
+  c.model.heads = 2;
+  c.model.mlp_hidden = 32;
+  c.model.dropout = 0.1;
+  c.model.max_latent_len = 32;
+  c.model.token_dim = 8;
+  c.model.latent_dim = 8;
+  c.model.codebook_size = 32;
+  c.model.scales = {4, 2, 1};
+  c.optim.lr = 2e-3;
+  c.optim.warmup_steps = 10;
+  c.optim.steps = 300;
+  c.data.batch_size = 4;
+  c.data.max_length = 64;
+  c.log.every = 1;
+  return c;
+}
+
+const char* kClips[] = {"dataset-1_bow_active_001", "dataset-1_walk_normal_002", "dataset-1_run_normal_001",
+                        "dataset-1_byebye_angry_001", "dataset-1_dash_normal_001"};
+
+// A handful of real clips, imported once for the whole file.
+struct RealData {
+  motion::Normalizer norm;
+  std::unique_ptr<data::BandaiDataset> dataset;
+};
+
+const RealData& real_data() {
+  static const RealData d = [] {
+    const fs::path dir = fcm::test::data_dir() / "bandai" / "dataset-1" / "data";
+    std::vector<data::BandaiClip> clips;
+    for (const char* c : kClips) clips.push_back(data::parse_bandai_name(dir / (std::string(c) + ".bvh")));
+    const fs::path h = fcm::test::data_dir() / "humanml3d";
+    RealData r{motion::Normalizer::load(h / "Mean.npy", h / "Std.npy").with_feature_bias(5.0), nullptr};
+    r.dataset = std::make_unique<data::BandaiDataset>(clips, bandai_clip_features);
+    return r;
+  }();
+  return d;
+}
+
+data::BatchConfig batch_config(const TrainConfig& c) {
+  data::BatchConfig b;
+  b.batch_size = c.data.batch_size;
+  b.crop.max_length = c.data.max_length;
+  b.seed = c.seed;
+  return b;
+}
+
+template <class R>
+std::map<std::string, Matrix<float>> snapshot(Autoencoder<R>& m) {
+  std::map<std::string, Matrix<float>> out;
+  for_each_parameter<float>(m, [&](const std::string& n, Parameter<float>& p) { out[n] = p.value; });
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("train config: paper defaults, strict keys, round trip", "[train][config]") {
+  const TrainConfig d = parse_config_text("{}");
+  CHECK(d.representation == RepresentationKind::Hybrid);
+  CHECK(d.model.d_model == 256);
+  CHECK(d.model.layers == 6);
+  CHECK(d.model.z_dim() == 256);
+  CHECK(d.model.codebook_size == 1024);
+  CHECK(d.model.scales == std::vector<Index>{8, 4, 2, 1});
+  CHECK(d.loss.commit == 0.01);
+  CHECK(d.loss.stage1.fk == 0.5);
+  CHECK(d.loss.stage2.vel == 0.2);
+  CHECK(d.loss.stage2.acc == 0.05);
+  CHECK(d.loss.stage2.jerk == 0.01);
+  CHECK(d.loss.stage2.fk == 0.1);
+  CHECK(d.loss.distill == 0.0);
+
+  CHECK_THROWS_WITH(parse_config_text(R"({"model": {"d_modle": 16}})"), Catch::Contains("unknown key 'model.d_modle'"));
+  CHECK_THROWS_WITH(parse_config_text(R"({"lr": 1})"), Catch::Contains("unknown key 'lr'"));
+  CHECK_THROWS_WITH(parse_config_text(R"({"loss": {"stage2": {"jerks": 1}}})"),
+                    Catch::Contains("unknown key 'loss.stage2.jerks'"));
+  CHECK_THROWS_WITH(parse_config_text(R"({"loss": {"distill": 0.02}})"), Catch::Contains("distill"));
+  CHECK_THROWS_WITH(parse_config_text(R"({"model": {"layers": "six"}})"), Catch::Contains("model.layers"));
+  CHECK_THROWS_WITH(parse_config_text(R"({"representation": "both"})"), Catch::Contains("both"));
+  CHECK_THROWS_WITH(parse_config_text("{"), Catch::Contains("not valid JSON"));
+
+  const TrainConfig t = tiny_config();
+  const TrainConfig back = parse_config(to_json(t));
+  CHECK(to_json(back) == to_json(t));
+  CHECK(back.model.scales == t.model.scales);
+
+  const fs::path file = fs::path(FCM_TEST_FIXTURES_DIR) / ".." / ".." / ".." / "configs" / "tiny.json";
+  const TrainConfig tiny = load_config(file);
+  CHECK(tiny.model.d_model == 16);
+}
+
+TEST_CASE("train stage 1 hybrid reduces the loss on real Bandai clips", "[train][real]") {
+  const RealData& d = real_data();
+  REQUIRE(d.dataset->size() == std::size(kClips));
+  const TrainConfig cfg = tiny_config();
+  const data::Batcher<data::BandaiDataset> batcher(*d.dataset, batch_config(cfg), &d.norm);
+  const KinematicLoss<float> loss(cfg.loss.stage1, d.norm);
+  Autoencoder<HybridRepr<float>> model(cfg.model);
+  initialize<float>(model, cfg.seed);
+  Trainer<HybridRepr<float>, data::BandaiDataset> tr(cfg, 1, model, batcher, loss);
+  std::ostringstream csv;
+  tr.set_log(&csv);
+  double first = 0, last = 0, first_rec = 0, last_rec = 0;
+  const int n = 300, w = 25;
+  for (int s = 0; s < n; ++s) {
+    const StepRecord r = tr.train_step();
+    REQUIRE(std::isfinite(r.losses.total));
+    if (s < w) first += r.losses.total / w, first_rec += r.losses.rec / w;
+    if (s >= n - w) last += r.losses.total / w, last_rec += r.losses.rec / w;
+  }
+  INFO("mean loss of the first " << w << " steps " << first << ", of the last " << last << "; rec " << first_rec
+                                 << " -> " << last_rec);
+  CHECK(last < 0.6 * first);
+  CHECK(last_rec < 0.6 * first_rec);
+  CHECK(tr.step() == n);
+  // The log: header and one row per step, with every column.
+  std::istringstream in(csv.str());
+  std::string line;
+  std::getline(in, line);
+  CHECK(line == csv_header());
+  int rows = 0;
+  while (std::getline(in, line)) {
+    ++rows;
+    CHECK(std::count(line.begin(), line.end(), ',') == 14);
+  }
+  CHECK(rows == n);
+}
+
+TEST_CASE("train stage 2 fine-tunes only the decoder", "[train][real]") {
+  const RealData& d = real_data();
+  TrainConfig cfg = tiny_config();
+  cfg.optim.steps = 5;
+  cfg.optim.warmup_steps = 1;
+  const data::Batcher<data::BandaiDataset> batcher(*d.dataset, batch_config(cfg), &d.norm);
+  const KinematicLoss<float> loss(cfg.loss.stage2, d.norm);
+  Autoencoder<HybridRepr<float>> model(cfg.model);
+  initialize<float>(model, cfg.seed);
+  const auto before = snapshot(model);
+  Trainer<HybridRepr<float>, data::BandaiDataset> tr(cfg, 2, model, batcher, loss);
+  double vel = 0;
+  for (int s = 0; s < 5; ++s) vel += tr.train_step().losses.vel;
+  CHECK(vel > 0);  // the stage 2 terms are evaluated
+  const auto after = snapshot(model);
+  int decoder_changed = 0;
+  for (const auto& [name, v] : before) {
+    if (name.rfind("decoder.", 0) == 0) {
+      decoder_changed += (after.at(name) != v) ? 1 : 0;
+    } else {
+      INFO(name);
+      CHECK(after.at(name) == v);  // encoder and representation (incl. codebook state) untouched
+    }
+  }
+  CHECK(decoder_changed > 0);
+  for (const auto& [name, st] : tr.optimizer().state()) CHECK(name.rfind("decoder.", 0) == 0);
+}
+
+TEMPLATE_TEST_CASE("train resume from a checkpoint is bit-exact", "[train][resume]", HybridRepr<float>,
+                   TokenOnlyRepr<float>, LatentOnlyRepr<float>) {
+  using R = TestType;
+  const RealData& d = real_data();
+  TrainConfig cfg = tiny_config();
+  cfg.optim.steps = 16;
+  cfg.optim.warmup_steps = 4;
+  const data::Batcher<data::BandaiDataset> batcher(*d.dataset, batch_config(cfg), &d.norm);
+  const KinematicLoss<float> loss(cfg.loss.stage1, d.norm);
+  const int n = 16;  // more than one epoch (5 clips / 4 per batch = 2 batches)
+
+  Autoencoder<R> a(cfg.model);
+  initialize<float>(a, cfg.seed);
+  Trainer<R, data::BandaiDataset> ta(cfg, 1, a, batcher, loss);
+  for (int s = 0; s < n; ++s) ta.train_step();
+
+  const fs::path dir = fs::temp_directory_path() / ("fcm-train-resume-" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  {
+    Autoencoder<R> b(cfg.model);
+    initialize<float>(b, cfg.seed);
+    Trainer<R, data::BandaiDataset> tb(cfg, 1, b, batcher, loss);
+    for (int s = 0; s < n / 2; ++s) tb.train_step();
+    tb.save(dir);
+  }
+  Autoencoder<R> c(cfg.model);
+  initialize<float>(c, cfg.seed + 99);  // different start: everything must come from the checkpoint
+  Trainer<R, data::BandaiDataset> tc(cfg, 1, c, batcher, loss);
+  tc.load(dir);
+  CHECK(tc.step() == n / 2);
+  for (int s = n / 2; s < n; ++s) tc.train_step();
+
+  const auto pa = snapshot(a), pc = snapshot(c);
+  REQUIRE(pa.size() == pc.size());
+  for (const auto& [name, v] : pa) {
+    INFO(name);
+    CHECK(pc.at(name) == v);
+  }
+  REQUIRE(ta.optimizer().state().size() == tc.optimizer().state().size());
+  for (const auto& [name, st] : ta.optimizer().state()) {
+    INFO(name);
+    const auto& other = tc.optimizer().state().at(name);
+    CHECK(other.step == st.step);
+    CHECK(other.exp_avg == st.exp_avg);
+    CHECK(other.exp_avg_sq == st.exp_avg_sq);
+  }
+
+  SECTION("a checkpoint of another stage or a mismatched pair is refused") {
+    Autoencoder<R> e(cfg.model);
+    const KinematicLoss<float> loss2(cfg.loss.stage2, d.norm);
+    Trainer<R, data::BandaiDataset> te(cfg, 2, e, batcher, loss2);
+    CHECK_THROWS_WITH(te.load(dir), Catch::Contains("stage 1"));
+    tc.save(dir / "later");
+    fs::copy_file(dir / "later" / "model.safetensors", dir / "model.safetensors", fs::copy_options::overwrite_existing);
+    Autoencoder<R> f(cfg.model);
+    Trainer<R, data::BandaiDataset> tf(cfg, 1, f, batcher, loss);
+    CHECK_THROWS_WITH(tf.load(dir), Catch::Contains("interrupted save"));
+  }
+  fs::remove_all(dir);
+}
