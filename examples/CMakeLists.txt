@@ -25,3 +25,11 @@ if(FCM_BUILD_TESTS)
       --binary $<TARGET_FILE:flowcomotion> --golden-dir ${FCM_GOLDEN_DIR})
   set_tests_properties(cli_flowcomotion viewer_screenshot PROPERTIES TIMEOUT 300)
 endif()
+
+if(FCM_BUILD_TESTS)
+  # train (stages 1 and 2, resume refusal) and reconstruct end to end on real Bandai clips, tiny model.
+  add_test(NAME cli_train_reconstruct
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/train_smoke.py
+      --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
+  set_tests_properties(cli_train_reconstruct PROPERTIES TIMEOUT 300)
+endif()
