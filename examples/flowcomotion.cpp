@@ -50,6 +50,10 @@
 // temporary file, and an existing OUT keeps its old contents.
 #include <CLI/CLI.hpp>
 
+#if defined(__GLIBC__)
+#include <malloc.h>
+#endif
+
 #include "fcm/data/bandai.hpp"
 #include "fcm/data/cache.hpp"
 #include "fcm/io/npy.hpp"
@@ -362,8 +366,19 @@ void train_with(const fcm::train::TrainConfig& cfg, const TrainArgs& a, const fc
   trainer.run(cfg.optim.steps, stage_dir);
 }
 
+// Every training step frees and re-allocates tens of MB of saved forward state. glibc hands such blocks back
+// to the OS and pages them in again on the next step, which made training forwards 2-3x slower
+// (bench/bench_repr.cpp, docs/benchmarks.md). The tool keeps freed memory in the process instead.
+void keep_freed_memory() {
+#if defined(__GLIBC__)
+  mallopt(M_MMAP_THRESHOLD, 32 << 20);  // glibc's maximum on 64-bit: larger blocks still use mmap
+  mallopt(M_TRIM_THRESHOLD, 1 << 30);
+#endif
+}
+
 void run_train(const TrainArgs& a) {
   namespace tr = fcm::train;
+  keep_freed_memory();
   const tr::TrainConfig cfg = tr::load_config(a.config);
   const fs::path out = a.out, stage_dir = out / ("stage" + std::to_string(a.stage));
   if (!fs::is_directory(a.data)) throw UsageError("--data " + a.data + ": not a directory");
