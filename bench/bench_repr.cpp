@@ -1,4 +1,5 @@
-// Benchmarks of the motion VAE's encoder and decoder (include/fcm/repr/vae.hpp) at paper-ish shapes:
+// Benchmarks of the motion VAE's encoder and decoder (include/fcm/repr/vae.hpp) and of the multi-scale
+// quantiser (include/fcm/repr/quantizer.hpp) at paper-ish shapes:
 // T = 196 frames (49 latent frames), 263 features, 6 layers, 4 heads, MLP 1024 (4*d at d 512), d 256 or 512,
 // batch 4 with one padded sample. Reported per iteration, with frames/s (items) over the batch. Run:
 //   fcm_bench_repr --benchmark_repetitions=3 --benchmark_report_aggregates_only=true
@@ -8,6 +9,7 @@
 // (a trainer can do the same with mallopt).
 #include "bench_common.hpp"
 
+#include <fcm/repr/quantizer.hpp>
 #include <fcm/repr/vae.hpp>
 
 using fcm::Index;
@@ -102,5 +104,60 @@ void BM_DecoderInference(benchmark::State& state) {
   state.SetItemsProcessed(state.iterations() * pad.valid_rows());
 }
 BENCHMARK(BM_DecoderInference)->Arg(256)->Arg(512)->Unit(benchmark::kMillisecond);
+
+}  // namespace
+
+namespace {
+
+// The token branch at the paper's shapes: 49 latent frames per sample, batch 4 (two padded), 64-d codes, 1024
+// codes, scales {8, 4, 2, 1}. The nearest-code search is one [rows, 64] x [64, 1024] product per scale.
+Padding latent_padding() { return Padding(49, {49, 49, 37, 24}); }
+
+fcm::MultiScaleRvq<float> trained_looking_quantizer() {
+  fcm::MultiScaleRvq<float> q;
+  q.set_codebook(random_input(1024, 64, 5));
+  return q;
+}
+
+double search_flops(const Padding& pad) {
+  double rows = 0;
+  for (Index s : {8, 4, 2, 1})
+    for (Index b = 0; b < pad.batch; ++b) rows += static_cast<double>(std::max<Index>(1, pad.length(b) / s));
+  return 2.0 * rows * 64 * 1024;
+}
+
+void BM_QuantizerForward(benchmark::State& state) {
+  const auto q = trained_looking_quantizer();
+  const Padding pad = latent_padding();
+  const Matrix<float> z = random_input(pad.rows(), 64, 6);
+  for (auto _ : state) {
+    fcm::MultiScaleRvq<float>::Context ctx;
+    benchmark::DoNotOptimize(q.forward(z, pad, nullptr, &ctx).z_q.data());
+  }
+  fcm::bench::set_flops(state, search_flops(pad));
+}
+BENCHMARK(BM_QuantizerForward)->Unit(benchmark::kMicrosecond);
+
+void BM_QuantizerBackward(benchmark::State& state) {
+  const auto q = trained_looking_quantizer();
+  const Padding pad = latent_padding();
+  fcm::MultiScaleRvq<float>::Context ctx;
+  const Matrix<float> zq = q.forward(random_input(pad.rows(), 64, 6), pad, nullptr, &ctx).z_q;
+  const Matrix<float> dz = random_input(zq.rows(), zq.cols(), 7);
+  for (auto _ : state) benchmark::DoNotOptimize(q.backward(ctx, dz, 0.01).data());
+  state.SetItemsProcessed(state.iterations() * pad.valid_rows());
+}
+BENCHMARK(BM_QuantizerBackward)->Unit(benchmark::kMicrosecond);
+
+void BM_QuantizerCodebookUpdate(benchmark::State& state) {
+  auto q = trained_looking_quantizer();
+  const Padding pad = latent_padding();
+  fcm::MultiScaleRvq<float>::Context ctx;
+  q.forward(random_input(pad.rows(), 64, 6), pad, nullptr, &ctx);
+  fcm::Rng rng(8);
+  for (auto _ : state) benchmark::DoNotOptimize(q.update_codebook(ctx, rng).reset_codes);
+  state.SetItemsProcessed(state.iterations() * pad.valid_rows());
+}
+BENCHMARK(BM_QuantizerCodebookUpdate)->Unit(benchmark::kMicrosecond);
 
 }  // namespace
