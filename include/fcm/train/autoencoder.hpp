@@ -3,6 +3,7 @@
 // features, with the losses of each stage and one backward through all of it.
 //
 //   stage 1: L = KinematicLoss(stage1: rec + 0.5 FK) + commit_w commit + kl_w KL        everything trains
+//                + lambda_dis(step) dis      with a Distiller (train/distiller.hpp; latent branch only)
 //   stage 2: L = KinematicLoss(stage2: rec + 0.2 vel + 0.05 acc + 0.01 jerk + global + 0.1 FK)
 //            encoder, representation (and so coupling) frozen: run in evaluation mode (no dropout, no
 //            reparameterisation noise: rng nullptr), no gradient into them, no codebook update.
@@ -18,6 +19,7 @@
 #include "fcm/repr/representation.hpp"
 #include "fcm/repr/vae.hpp"
 #include "fcm/train/config.hpp"
+#include "fcm/train/distiller.hpp"
 
 #include <string>
 #include <type_traits>
@@ -68,6 +70,7 @@ struct StepLosses {
   double total = 0;  // the weighted objective that was differentiated
   double rec = 0, fk = 0, vel = 0, acc = 0, jerk = 0, global = 0;
   double commit = 0, kl = 0;
+  double dis = 0, dis_weight = 0;  // the distillation loss (unweighted) and lambda_dis at this step
   double usage = 0, perplexity = 0;  // this batch's codebook usage / perplexity (0 without a token branch)
   Index frames = 0;                  // valid frames in the batch
 };
@@ -104,8 +107,12 @@ class Autoencoder {
 
   // x [B*T, 263] normalised features -> z [B*n, z_dim] (evaluation mode when rng is nullptr).
   Matrix<T> encode(const Matrix<T>& x, const Padding& frames, Rng* rng = nullptr) const {
+    return encode_output(x, frames, rng).z;
+  }
+  // The same with everything the representation reports (token ids per scale, mu / logvar, losses).
+  typename R::Output encode_output(const Matrix<T>& x, const Padding& frames, Rng* rng = nullptr) const {
     const Matrix<T> h = encoder_.forward(x, frames, rng, nullptr);
-    return repr_.forward(h, encoder_.latent_padding(frames), rng, nullptr).z;
+    return repr_.forward(h, encoder_.latent_padding(frames), rng, nullptr);
   }
   Matrix<T> decode(const Matrix<T>& z, const Padding& frames, Rng* rng = nullptr) const {
     return decoder_.forward(z, frames, rng, nullptr);
@@ -113,8 +120,11 @@ class Autoencoder {
   Matrix<T> reconstruct(const Matrix<T>& x, const Padding& frames) const { return decode(encode(x, frames), frames); }
 
   // One batch: forward, the stage's loss, backward through everything trainable (gradients ACCUMULATE).
+  // distill (stage 1, a representation with a latent branch, training mode): adds lambda_dis(step) * dis and
+  // accumulates the student projection head's gradients in *distill.
   StepLosses forward_backward(const Matrix<T>& x, const Padding& frames, const KinematicLoss<T>& kin,
-                              const LossConfig& w, Rng* rng, Context& ctx) {
+                              const LossConfig& w, Rng* rng, Context& ctx, Distiller<T>* distill = nullptr,
+                              std::int64_t step = 0) {
     StepLosses s;
     s.frames = frames.valid_rows();
     const Padding latent = encoder_.latent_padding(frames);
@@ -140,7 +150,17 @@ class Autoencoder {
     const Matrix<T> dz = decoder_.backward(ctx.decoder, k.grad);
     if (full) {
       s.total += w.commit * s.commit + w.kl * s.kl;
-      const Matrix<T> dh = repr_.backward(ctx.repr, dz, LossWeights{w.commit, w.kl});
+      Matrix<T> dh = repr_.backward(ctx.repr, dz, LossWeights{w.commit, w.kl});
+      if constexpr (HasLatentBranch<R>) {
+        if (distill && rng) {
+          auto& mu_head = repr_.latent().mu_head();
+          const DistillResult<T> d = distill->run(x, frames, rep.latent.mu, latent, encoder_, mu_head, *rng, step);
+          s.dis = d.value;
+          s.dis_weight = d.weight;
+          s.total += d.weight * d.value;
+          if (d.dmu.size() != 0) dh += mu_head.backward(ctx.repr.latent.head, d.dmu);
+        }
+      }
       encoder_.backward(ctx.encoder, dh);
     }
     return s;

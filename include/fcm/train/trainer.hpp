@@ -12,7 +12,10 @@
 // agree on load, so a crash between the two writes is detected rather than resumed from a mixed state):
 //   model.safetensors      every parameter (incl. the codebook's EMA state), F32; metadata step, stage
 //   optimizer.safetensors  "adamw.<param>.exp_avg" / ".exp_avg_sq" [rows, cols]; metadata step, stage,
-//                          adamw.steps and "adamw.<param>.step" per parameter
+//                          adamw.steps and "adamw.<param>.step" per parameter (the student projection head's
+//                          parameters are "distill.student_head.*")
+//   distill.safetensors    stage 1 with distillation only: the Distiller (teacher encoder and mu head, both
+//                          projection heads, the centre); metadata step, stage. Not needed for inference.
 #pragma once
 
 #include "fcm/core/parameter.hpp"
@@ -33,6 +36,7 @@
 #include <filesystem>
 #include <fstream>
 #include <iomanip>
+#include <memory>
 #include <ostream>
 #include <sstream>
 #include <string>
@@ -47,14 +51,15 @@ struct StepRecord {
 };
 
 inline const char* csv_header() {
-  return "step,loss,rec,fk,vel,acc,jerk,global,commit,kl,usage,perplexity,lr,grad_norm,frames_per_s";
+  return "step,loss,rec,fk,vel,acc,jerk,global,commit,kl,dis,dis_weight,usage,perplexity,lr,grad_norm,frames_per_s";
 }
 
 inline std::string csv_row(const StepRecord& r) {
   std::ostringstream o;
   o << std::setprecision(9) << r.step << ',' << r.losses.total << ',' << r.losses.rec << ',' << r.losses.fk << ','
     << r.losses.vel << ',' << r.losses.acc << ',' << r.losses.jerk << ',' << r.losses.global << ','
-    << r.losses.commit << ',' << r.losses.kl << ',' << r.losses.usage << ',' << r.losses.perplexity << ',' << r.lr
+    << r.losses.commit << ',' << r.losses.kl << ',' << r.losses.dis << ',' << r.losses.dis_weight << ','
+    << r.losses.usage << ',' << r.losses.perplexity << ',' << r.lr
     << ',' << r.grad_norm << ',' << r.frames_per_s;
   return o.str();
 }
@@ -69,6 +74,84 @@ inline Matrix<float> bandai_clip_features(const std::filesystem::path& bvh) {
   for (int j = 0; j < motion::kNumJoints; ++j) target.row(j) = m.joints.row(0).segment(3 * j, 3);
   return motion::joints_to_features(m.joints, target).cast<float>();
 }
+
+namespace detail {
+
+inline std::int64_t meta_int(const std::map<std::string, std::string>& m, const std::string& key,
+                             const std::filesystem::path& file) {
+  const auto it = m.find(key);
+  if (it == m.end()) throw FormatError("checkpoint '" + file.string() + "': metadata '" + key + "' is missing");
+  try {
+    size_t used = 0;
+    const long long v = std::stoll(it->second, &used);
+    if (used != it->second.size()) throw std::invalid_argument("trailing");
+    return v;
+  } catch (const std::exception&) {
+    throw FormatError("checkpoint '" + file.string() + "': metadata '" + key + "' = '" + it->second +
+                      "' is not an integer");
+  }
+}
+
+// optimizer.safetensors: "adamw.<param>.exp_avg" / ".exp_avg_sq", metadata = meta + adamw.steps and the
+// per-parameter step counts. Exact dtype (F64 for double) so that a resume is bit-exact.
+template <class T>
+void save_adamw(const std::filesystem::path& file, const AdamW<T>& adamw, std::map<std::string, std::string> meta) {
+  std::map<std::string, Matrix<T>> tensors;
+  meta["adamw.steps"] = std::to_string(adamw.steps());
+  for (const auto& [name, st] : adamw.state()) {
+    tensors["adamw." + name + ".exp_avg"] = st.exp_avg;
+    tensors["adamw." + name + ".exp_avg_sq"] = st.exp_avg_sq;
+    meta["adamw." + name + ".step"] = std::to_string(st.step);
+  }
+  save_tensors<T>(file, tensors, meta, std::is_same_v<T, double> ? DType::F64 : DType::F32);
+}
+
+template <class T>
+struct LoadedAdamW {
+  std::map<std::string, AdamWState<T>> state;
+  std::int64_t steps = 0;  // adamw.steps
+  std::int64_t step = 0;   // the trainer's step recorded with it
+};
+
+// Reads what save_adamw wrote, checking that it was written by `stage`.
+template <class T>
+LoadedAdamW<T> load_adamw(const std::filesystem::path& file, int stage) {
+  TensorMap<T> opt = load_tensors<T>(file);
+  LoadedAdamW<T> out;
+  out.step = meta_int(opt.metadata, "step", file);
+  if (meta_int(opt.metadata, "stage", file) != stage)
+    throw FormatError("checkpoint '" + file.string() + "': written by stage " + opt.metadata.at("stage") +
+                      ", resuming stage " + std::to_string(stage));
+  for (auto& [name, m] : opt.tensors) {
+    const auto strip = [&](const std::string& suffix) -> std::string {
+      if (name.rfind("adamw.", 0) == 0 && name.size() > 6 + suffix.size() &&
+          name.compare(name.size() - suffix.size(), suffix.size(), suffix) == 0)
+        return name.substr(6, name.size() - 6 - suffix.size());
+      return {};
+    };
+    if (std::string p = strip(".exp_avg_sq"); !p.empty()) out.state[p].exp_avg_sq = m;
+    else if (std::string q = strip(".exp_avg"); !q.empty()) out.state[q].exp_avg = m;
+    else throw FormatError("checkpoint '" + file.string() + "': unexpected tensor '" + name + "'");
+  }
+  for (auto& [name, st] : out.state) st.step = meta_int(opt.metadata, "adamw." + name + ".step", file);
+  out.steps = meta_int(opt.metadata, "adamw.steps", file);
+  return out;
+}
+
+}  // namespace detail
+
+// The parameters one optimiser step updates: the autoencoder's, and the distiller's under "distill." (its
+// teacher is frozen, so only the student head trains).
+template <class Model, class D>
+struct TrainedModules {
+  Model& model;
+  D* distill;
+  template <class F>
+  void visit_parameters(F&& f, const std::string& prefix = "") {
+    model.visit_parameters(f, prefix);
+    if (distill) distill->visit_parameters(f, prefix + "distill.");
+  }
+};
 
 template <class R, class Source>
 class Trainer {
@@ -89,7 +172,19 @@ class Trainer {
         adamw_(AdamWConfig{cfg.optim.lr, cfg.optim.beta1, cfg.optim.beta2, cfg.optim.eps, cfg.optim.weight_decay}) {
     validate(cfg_);
     model_.set_stage(stage);
+    if constexpr (HasLatentBranch<R>) {
+      if (stage == 1 && cfg_.loss.distill > 0) {
+        auto& mu_head = model_.representation().latent().mu_head();
+        distill_ = std::make_unique<Distiller<T>>(model_.encoder().config(), mu_head.config().out, cfg_.distill,
+                                                  cfg_.loss.distill, cfg_.optim.steps);
+        initialize<T>(*distill_, data::seed_of(cfg_.seed, 0x64697374ULL));
+        distill_->start_teacher_from(model_.encoder(), mu_head);
+      }
+    }
   }
+
+  // The stage-1 distillation state (nullptr: none for this representation, stage or config).
+  Distiller<T>* distiller() { return distill_.get(); }
 
   std::int64_t step() const { return step_; }
   const AdamW<T>& optimizer() const { return adamw_; }
@@ -110,15 +205,19 @@ class Trainer {
     Rng rng(data::seed_of(cfg_.seed, 0x73746570ULL, static_cast<std::uint64_t>(stage_), static_cast<std::uint64_t>(s)));
     const Matrix<T> x = batch.motion.template cast<T>();
 
-    zero_grad<T>(model_);
+    TrainedModules<Model, Distiller<T>> trained{model_, distill_.get()};
+    zero_grad<T>(trained);
     typename Model::Context ctx;
     StepRecord rec;
-    rec.losses = model_.forward_backward(x, batch.padding, loss_, cfg_.loss, &rng, ctx);
-    rec.grad_norm = cfg_.optim.clip > 0 ? clip_grad_norm<T>(model_, cfg_.optim.clip) : grad_norm<T>(model_);
+    rec.losses = model_.forward_backward(x, batch.padding, loss_, cfg_.loss, &rng, ctx, distill_.get(), s);
+    rec.grad_norm = cfg_.optim.clip > 0 ? clip_grad_norm<T>(trained, cfg_.optim.clip) : grad_norm<T>(trained);
     rec.lr = schedule_(s);
     adamw_.set_lr(rec.lr);
-    adamw_.step(model_);
+    adamw_.step(trained);
     model_.update_codebook(ctx, rng);
+    if constexpr (HasLatentBranch<R>) {
+      if (distill_) distill_->update_teacher(model_.encoder(), model_.representation().latent().mu_head(), s);
+    }
     step_ = s + 1;
     rec.step = step_;
     const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
@@ -144,70 +243,44 @@ class Trainer {
     std::filesystem::create_directories(dir);
     std::map<std::string, std::string> meta{{"step", std::to_string(step_)}, {"stage", std::to_string(stage_)},
                                             {"format", "fcm-train-1"}};
-    std::map<std::string, Matrix<T>> tensors;
-    std::map<std::string, std::string> ometa = meta;
-    ometa["adamw.steps"] = std::to_string(adamw_.steps());
-    for (const auto& [name, st] : adamw_.state()) {
-      tensors["adamw." + name + ".exp_avg"] = st.exp_avg;
-      tensors["adamw." + name + ".exp_avg_sq"] = st.exp_avg_sq;
-      ometa["adamw." + name + ".step"] = std::to_string(st.step);
-    }
-    const DType dt = std::is_same_v<T, double> ? DType::F64 : DType::F32;  // exact: resume is bit-exact
-    save_tensors<T>(dir / "optimizer.safetensors", tensors, ometa, dt);
+    detail::save_adamw<T>(dir / "optimizer.safetensors", adamw_, meta);
     ModuleSaveOptions mo;
-    mo.dtype = dt;
+    mo.dtype = std::is_same_v<T, double> ? DType::F64 : DType::F32;  // exact: resume is bit-exact
     mo.metadata = meta;
+    if (distill_) save_module<T>(dir / "distill.safetensors", *distill_, mo);
     save_module<T>(dir / "model.safetensors", model_, mo);
   }
 
   // Restores parameters, AdamW state and the step from dir (written by save() of the same stage).
   void load(const std::filesystem::path& dir) {
     const std::filesystem::path mp = dir / "model.safetensors", op = dir / "optimizer.safetensors";
-    TensorMap<T> opt = load_tensors<T>(op);
-    const std::int64_t ostep = meta_int(opt.metadata, "step", op);
-    if (meta_int(opt.metadata, "stage", op) != stage_)
-      throw FormatError("checkpoint '" + op.string() + "': written by stage " + opt.metadata.at("stage") +
-                        ", resuming stage " + std::to_string(stage_));
-    std::map<std::string, AdamWState<T>> state;
-    for (auto& [name, m] : opt.tensors) {
-      const auto strip = [&](const std::string& suffix) -> std::string {
-        if (name.rfind("adamw.", 0) == 0 && name.size() > 6 + suffix.size() &&
-            name.compare(name.size() - suffix.size(), suffix.size(), suffix) == 0)
-          return name.substr(6, name.size() - 6 - suffix.size());
-        return {};
-      };
-      if (std::string p = strip(".exp_avg_sq"); !p.empty()) state[p].exp_avg_sq = m;
-      else if (std::string q = strip(".exp_avg"); !q.empty()) state[q].exp_avg = m;
-      else throw FormatError("checkpoint '" + op.string() + "': unexpected tensor '" + name + "'");
-    }
-    for (auto& [name, st] : state) st.step = meta_int(opt.metadata, "adamw." + name + ".step", op);
-    const std::int64_t asteps = meta_int(opt.metadata, "adamw.steps", op);
+    detail::LoadedAdamW<T> opt = detail::load_adamw<T>(op, stage_);
+    const std::int64_t ostep = opt.step;
     // Parameters last: load_module is all-or-nothing, so on error the model is unchanged.
+    if (distill_) {
+      const std::filesystem::path dp = dir / "distill.safetensors";
+      if (!std::filesystem::exists(dp))
+        throw FormatError("checkpoint '" + dir.string() + "': distill.safetensors is missing (the config distills; "
+                          "was the checkpoint written with loss.distill = 0?)");
+      // Into a scratch copy first, so that a failure below leaves this trainer as it was.
+      Distiller<T> scratch = *distill_;
+      const std::int64_t dstep = detail::meta_int(load_module<T>(dp, scratch), "step", dp);
+      if (dstep != ostep)
+        throw FormatError("checkpoint '" + dir.string() + "': distill.safetensors is at step " + std::to_string(dstep) +
+                          " but optimizer.safetensors at step " + std::to_string(ostep) + " (an interrupted save?)");
+      *distill_ = std::move(scratch);
+    }
     const auto mmeta = load_module<T>(mp, model_);
-    const std::int64_t mstep = meta_int(mmeta, "step", mp);
+    const std::int64_t mstep = detail::meta_int(mmeta, "step", mp);
     if (mstep != ostep)
       throw FormatError("checkpoint '" + dir.string() + "': model.safetensors is at step " + std::to_string(mstep) +
                         " but optimizer.safetensors at step " + std::to_string(ostep) + " (an interrupted save?)");
-    adamw_.state() = std::move(state);
-    adamw_.set_steps(asteps);
+    adamw_.state() = std::move(opt.state);
+    adamw_.set_steps(opt.steps);
     step_ = mstep;
   }
 
  private:
-  static std::int64_t meta_int(const std::map<std::string, std::string>& m, const std::string& key,
-                               const std::filesystem::path& file) {
-    const auto it = m.find(key);
-    if (it == m.end()) throw FormatError("checkpoint '" + file.string() + "': metadata '" + key + "' is missing");
-    try {
-      size_t used = 0;
-      const long long v = std::stoll(it->second, &used);
-      if (used != it->second.size()) throw std::invalid_argument("trailing");
-      return v;
-    } catch (const std::exception&) {
-      throw FormatError("checkpoint '" + file.string() + "': metadata '" + key + "' = '" + it->second +
-                        "' is not an integer");
-    }
-  }
 
   // Step s -> (epoch, batch index), refreshing the cached plan when the epoch changes.
   std::pair<std::uint64_t, size_t> locate(std::int64_t s) {
@@ -237,6 +310,7 @@ class Trainer {
       const double eta = done > 0 ? el / done * static_cast<double>(cfg_.optim.steps - r.step) : 0.0;
       *progress_ << "stage " << stage_ << " step " << r.step << "/" << cfg_.optim.steps << "  loss "
                  << std::setprecision(4) << r.losses.total << " (rec " << r.losses.rec << ", fk " << r.losses.fk
+                 << (r.losses.dis_weight > 0 ? ", dis " + std::to_string(r.losses.dis) : std::string())
                  << ")  lr " << r.lr << "  " << std::setprecision(0) << std::fixed << r.frames_per_s
                  << " frames/s  ETA " << eta << " s" << std::defaultfloat << std::endl;
     }
@@ -249,6 +323,7 @@ class Trainer {
   const KinematicLoss<T>& loss_;
   WarmupCosineSchedule schedule_;
   AdamW<T> adamw_;
+  std::unique_ptr<Distiller<T>> distill_;
   std::int64_t step_ = 0;
   std::vector<std::vector<size_t>> plan_;
   std::uint64_t plan_epoch_ = 0;
