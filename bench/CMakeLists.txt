@@ -10,3 +10,4 @@ endfunction()
 
 fcm_add_benchmark(fcm_bench bench_layers.cpp)       # every layer at the paper's shapes + the GEMM baseline
 fcm_add_benchmark(fcm_bench_repr bench_repr.cpp)    # encoder / decoder forward and backward
+fcm_add_benchmark(fcm_bench_flow bench_flow.cpp)    # flow head: one velocity evaluation, a 40-step CFG sample

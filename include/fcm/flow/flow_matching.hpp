@@ -57,6 +57,35 @@ concept ModelVelocity = ModelPrepare<M, T> && requires(const M& m, const Matrix<
 template <class M, class T>
 concept VelocityModel = detail::ModelPrepare<M, T> && detail::ModelVelocity<M, T>;
 
+// Optional members a model may add for speed; the sampler uses them when present (FlowTransformer has both):
+//   typename Model::Workspace + velocity(z, pad, t, cond, out, Workspace&) const   // reused buffers
+//   prepare_times(Cond&, std::span<const T> times) const   // precompute what depends only on t and the text
+namespace detail {
+
+template <class M, class T>
+concept ModelWorkspace = ModelPrepare<M, T> && requires { typename M::Workspace; } &&
+                         std::default_initializable<typename M::Workspace> &&
+                         requires(const M& m, const Matrix<T>& z, const Padding& pad, const Matrix<T>& t,
+                                  const model_cond_t<M, T>& c, Matrix<T>& out, typename M::Workspace& ws) {
+                           m.velocity(z, pad, t, c, out, ws);
+                         };
+
+template <class M, class T>
+concept ModelPrepareTimes = ModelPrepare<M, T> && requires(const M& m, model_cond_t<M, T>& c, std::span<const T> times) {
+  m.prepare_times(c, times);
+};
+
+template <class M, class T, bool = ModelWorkspace<M, T>>
+struct model_workspace {
+  using type = std::monostate;
+};
+template <class M, class T>
+struct model_workspace<M, T, true> {
+  using type = typename M::Workspace;
+};
+
+}  // namespace detail
+
 #define FCM_FLOW_CHECK_MODEL(WHO, M, T)                                                                          \
   static_assert(::fcm::detail::ModelPrepare<M, T>,                                                               \
                 WHO ": the model needs prepare(text, text_pad) const taking (const Matrix<T>& [B*L, E], const " \
@@ -105,6 +134,11 @@ class GuidedModel {
   bool stacked() const { return stacked_; }
   const Cond& condition() const { return cond_; }
 
+  // The times the solver will evaluate at, when the model can precompute their time-only work (else a no-op).
+  void prepare_times(std::span<const T> times) {
+    if constexpr (detail::ModelPrepareTimes<Model, T>) model_.prepare_times(cond_, times);
+  }
+
   // out [B*n, D] = guided model output at (z [B*n, D], t). Shapes are compared before any message is built:
   // a std::string made per call would be a heap allocation inside the solver loop.
   void operator()(const Matrix<T>& z, T t, Matrix<T>& out) {
@@ -113,7 +147,7 @@ class GuidedModel {
     t_.setConstant(t);
     if (!stacked_) {
       out.resize(z.rows(), z.cols());
-      model_.velocity(z, pad_, t_, cond_, out);
+      evaluate(z, pad_, out);
       if (out.rows() != z.rows() || out.cols() != z.cols())
         require_shape("GuidedModel: model.velocity output", out.rows(), out.cols(), z.rows(), z.cols());
       return;
@@ -121,7 +155,7 @@ class GuidedModel {
     const Index n = z.rows();
     z2_.topRows(n) = z;
     z2_.bottomRows(n) = z;
-    model_.velocity(z2_, pad2_, t_, cond_, v2_);
+    evaluate(z2_, pad2_, v2_);
     if (v2_.rows() != 2 * n || v2_.cols() != z.cols())
       require_shape("GuidedModel: model.velocity output (2B batch)", v2_.rows(), v2_.cols(), 2 * n, z.cols());
     const T s = static_cast<T>(scale_);
@@ -132,6 +166,13 @@ class GuidedModel {
   std::array<const Matrix<T>*, 3> buffers() const { return {&z2_, &v2_, &t_}; }
 
  private:
+  void evaluate(const Matrix<T>& z, const Padding& pad, Matrix<T>& out) {
+    if constexpr (detail::ModelWorkspace<Model, T>)
+      model_.velocity(z, pad, t_, cond_, out, workspace_);
+    else
+      model_.velocity(z, pad, t_, cond_, out);
+  }
+
   static std::vector<Index> twice(const std::vector<Index>& l) {
     std::vector<Index> out(l);
     out.insert(out.end(), l.begin(), l.end());
@@ -158,6 +199,7 @@ class GuidedModel {
   Cond cond_;
   Matrix<T> z2_, v2_;  // [2B*n, D]: z in both halves; [v_c; v_u]
   Matrix<T> t_;        // [B, 1] or [2B, 1]
+  typename detail::model_workspace<Model, T>::type workspace_;  // the model's buffers, kept across steps
 };
 
 // ---------------------------------------------------------------------------------------------------------
@@ -349,6 +391,7 @@ class FlowMatching {
     pad.check_rows("FlowMatching::sample z0", z.rows());
     zero_padding(z, pad);
     GuidedModel<T, Model> guided(model, text, text_pad, pad, z.cols(), cfg_.cfg_scale, cfg_.cfg);
+    guided.prepare_times(stage_times());
     solver_.reserve(z.rows(), z.cols());
 
     constexpr size_t n_solver = std::tuple_size_v<decltype(solver_.buffers())>;
@@ -367,6 +410,20 @@ class FlowMatching {
   }
 
  private:
+  // Every t the solver passes to the model over the grid, in float exactly as step() computes it: found by
+  // a dry run of a fresh solver on a 1 x 1 state with a zero velocity that records its times.
+  std::vector<T> stage_times() const {
+    std::vector<T> times;
+    times.reserve(static_cast<size_t>(evaluations()));
+    S dry;
+    Matrix<T> z = Matrix<T>::Zero(1, 1);
+    integrate(dry, [&](const Matrix<T>&, T t, Matrix<T>& v) {
+      times.push_back(t);
+      v.setZero(1, 1);
+    }, z, grid_);
+    return times;
+  }
+
   static TimeGrid make_grid(const Config& cfg) {
     if (!cfg.grid.empty()) return TimeGrid(cfg.grid);
     if (cfg.steps < 1) throw std::invalid_argument("FlowMatching: steps must be >= 1, got " + std::to_string(cfg.steps));

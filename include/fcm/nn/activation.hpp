@@ -26,6 +26,16 @@ class Gelu {
     const auto a = x.array();
     return (T(0.5) * a * (T(1) + (T(kSqrt2OverPi) * (a + T(0.044715) * a.cube())).tanh())).matrix();
   }
+  // In place on any block (inference into a reused buffer); same arithmetic as forward.
+  template <class Block>
+  void forward_inplace(Block&& x) const {
+    if (form_ == GeluForm::Erf) {
+      x = x.unaryExpr([](T v) { return T(0.5) * v * (T(1) + std::erf(v * T(kInvSqrt2))); });
+      return;
+    }
+    auto a = x.array();
+    a = T(0.5) * a * (T(1) + (T(kSqrt2OverPi) * (a + T(0.044715) * a.cube())).tanh());
+  }
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dy) const {
     require_shape("Gelu.backward gradient", dy.rows(), dy.cols(), ctx.x.rows(), ctx.x.cols());
     if (form_ == GeluForm::Erf) {

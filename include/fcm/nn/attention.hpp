@@ -201,6 +201,31 @@ class MultiHeadAttention {
   Linear<T>& out_proj() { return out_proj_; }
   RmsNorm<T>& q_norm() { return q_norm_; }
   RmsNorm<T>& k_norm() { return k_norm_; }
+  const Linear<T>& q_proj() const { return q_proj_; }
+  const Linear<T>& k_proj() const { return k_proj_; }
+  const Linear<T>& v_proj() const { return v_proj_; }
+  const Linear<T>& out_proj() const { return out_proj_; }
+
+  // Inference pieces for callers that reuse buffers and split the work between threads (the flow head's
+  // sampler): together they equal forward_self / forward_cached.
+  //   head_norm(q, rows, h): QK RMSNorm of head h on rows [r0, r0 + n) of q (no-op without qk_norm);
+  //   attend_head(...): one (sample, head h) of attend(): queries rows [q0, q0 + lq) of q, keys/values rows
+  //     [k0, k0 + lk) of k, v; writes o's rows [q0, q0 + lq) of head h (the caller zeroes the rest of the
+  //     sample, and all of it when lk == 0); `scores` and `red` are scratch.
+  void q_head_norm(Matrix<T>& q, Index r0, Index n, Index h) const {
+    if (cfg_.qk_norm) q_norm_.forward_inplace(q.block(r0, h * hd_, n, hd_));
+  }
+  void k_head_norm(Matrix<T>& k, Index r0, Index n, Index h) const {
+    if (cfg_.qk_norm) k_norm_.forward_inplace(k.block(r0, h * hd_, n, hd_));
+  }
+  void attend_head(const Matrix<T>& q, const Matrix<T>& k, const Matrix<T>& v, Index q0, Index lq, Index k0,
+                   Index lk, Index h, Matrix<T>& o, Matrix<T>& scores, Eigen::Matrix<T, Eigen::Dynamic, 1>& red) const {
+    if (lq == 0 || lk == 0) return;
+    attend_block(q, k, q0, k0, lq, lk, h, scores, red);
+    o.block(q0, h * hd_, lq, hd_).noalias() = scores * v.block(k0, h * hd_, lk, hd_);
+  }
+  // Rows of y that must be exactly 0 after out_proj (see the masking note at the top).
+  static void zero_silent(Matrix<T>& y, const Padding& qpad, const Padding& kpad) { zero_silent_rows(y, qpad, kpad); }
 
  private:
   static AttentionConfig validated(AttentionConfig cfg) {
@@ -274,7 +299,6 @@ class MultiHeadAttention {
   Matrix<T> attend(const Matrix<T>& q, const Matrix<T>& k, const Matrix<T>& v, const Padding& qpad,
                    const Padding& kpad, std::vector<Matrix<T>>* probs) const {
     const Index heads = cfg_.heads, tq = qpad.time, tk = kpad.time;
-    const T scale = T(1) / std::sqrt(T(hd_));
     Matrix<T> o = Matrix<T>::Zero(q.rows(), cfg_.dim);
     if (probs) probs->assign(static_cast<size_t>(qpad.batch * heads), Matrix<T>());
     Matrix<T> s;
@@ -283,17 +307,24 @@ class MultiHeadAttention {
       const Index lq = qpad.length(b), lk = kpad.length(b);
       if (lq == 0 || lk == 0) continue;
       for (Index h = 0; h < heads; ++h) {
-        s.resize(lq, lk);
-        s.noalias() = (scale * q.block(b * tq, h * hd_, lq, hd_)) * k.block(b * tk, h * hd_, lk, hd_).transpose();
-        red = s.rowwise().maxCoeff();  // evaluated first: s is overwritten below
-        s = (s.array().colwise() - red.array()).exp().matrix();
-        red = s.rowwise().sum();
-        s.array().colwise() /= red.array();
+        attend_block(q, k, b * tq, b * tk, lq, lk, h, s, red);
         o.block(b * tq, h * hd_, lq, hd_).noalias() = s * v.block(b * tk, h * hd_, lk, hd_);
         if (probs) (*probs)[static_cast<size_t>(b * heads + h)] = std::move(s);
       }
     }
     return o;
+  }
+
+  // s [lq, lk] = softmax over keys of the scaled scores of head h, queries from row q0, keys from row k0.
+  void attend_block(const Matrix<T>& q, const Matrix<T>& k, Index q0, Index k0, Index lq, Index lk, Index h,
+                    Matrix<T>& s, Eigen::Matrix<T, Eigen::Dynamic, 1>& red) const {
+    const T scale = T(1) / std::sqrt(T(hd_));
+    s.resize(lq, lk);
+    s.noalias() = (scale * q.block(q0, h * hd_, lq, hd_)) * k.block(k0, h * hd_, lk, hd_).transpose();
+    red = s.rowwise().maxCoeff();  // evaluated first: s is overwritten below
+    s = (s.array().colwise() - red.array()).exp().matrix();
+    red = s.rowwise().sum();
+    s.array().colwise() /= red.array();
   }
 
   // With P the probabilities and dO the output gradient of one block:

@@ -49,6 +49,9 @@ class Mlp {
   const MlpConfig& config() const { return cfg_; }
   Linear<T>& fc1() { return fc1_; }
   Linear<T>& fc2() { return fc2_; }
+  const Linear<T>& fc1() const { return fc1_; }
+  const Linear<T>& fc2() const { return fc2_; }
+  const Gelu<T>& activation() const { return act_; }
 
  private:
   MlpConfig cfg_;

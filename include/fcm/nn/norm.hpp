@@ -55,6 +55,21 @@ class LayerNorm {
     return y;
   }
 
+  // Inference into a reused buffer: rows [r0, r0 + n) of y (already [N, D]) = forward(x) there, with the
+  // same arithmetic row by row.
+  void forward_rows(const Matrix<T>& x, Matrix<T>& y, Index r0, Index n) const {
+    for (Index i = r0; i < r0 + n; ++i) {
+      const T mean = x.row(i).mean();
+      const T var = (x.row(i).array() - mean).square().mean();
+      const T rstd = T(1) / std::sqrt(var + T(cfg_.eps));
+      y.row(i) = (x.row(i).array() - mean) * rstd;
+      if (cfg_.affine) {
+        y.row(i).array() *= weight_.value.row(0).array();
+        y.row(i) += bias_.value.row(0);
+      }
+    }
+  }
+
   // dx = rstd * (g - mean(g) - xhat * mean(g * xhat)), g = dy * gamma
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dy) {
     require_shape("LayerNorm.backward gradient", dy.rows(), dy.cols(), ctx.xhat.rows(), cfg_.dim);
@@ -120,6 +135,17 @@ class RmsNorm {
       ctx->rrms = std::move(rrms);
     }
     return y;
+  }
+
+  // In place on an [n, dim] block (e.g. one head's columns of a [rows, heads*dim] matrix); same arithmetic
+  // as forward.
+  template <class Block>
+  void forward_inplace(Block&& x) const {
+    for (Index i = 0; i < x.rows(); ++i) {
+      const T r = T(1) / std::sqrt(x.row(i).squaredNorm() / T(cfg_.dim) + T(cfg_.eps));
+      x.row(i) *= r;
+      if (cfg_.affine) x.row(i).array() *= weight_.value.row(0).array();
+    }
   }
 
   // dx = r * g - x * r^3 * mean(g * x), g = dy * w

@@ -1,0 +1,238 @@
+"""The flow head against PyTorch, in one invocation: one velocity evaluation of the CFG batch (2 samples) and a
+full 40-step classifier-free-guided Euler sample, at 1 and 2 threads, for the Orbit and the Nova network at
+the paper's size (15 blocks, d 512, 8 heads, MLP 2048, 49 latent frames, 32 text tokens, latent 256).
+
+    /usr/bin/python3 bench/compare_flow_torch.py /tmp/fcm-bench-build/bench/fcm_bench_flow \\
+        [--repetitions 5] [--sample-repetitions 3] [--blocks orbit,nova]
+
+The torch network is written here from docs/flow.md's equations (tests/parity/gen_flow.py holds the parity
+port, but it writes fixtures when imported). It runs the way a torch sampler would: float32 under
+inference_mode, the text memory and every block's cross-attention K/V computed once per sample, the batch
+[conditional; unconditional] evaluated as one batch of 2, v = v_u + s (v_c - v_u). fcm's figures come from
+fcm_bench_flow (Google Benchmark, medians), run here with OMP_NUM_THREADS matching its thread argument."""
+import argparse
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+import torch.nn.functional as F
+
+D, HEADS, HIDDEN, DEPTH, LATENT, TEXT_DIM, FRAMES, TOKENS, STEPS, CFG = 512, 8, 2048, 15, 256, 512, 49, 32, 40, 2.0
+EPS = 1e-6
+
+
+def layer_norm(x):
+    return F.layer_norm(x, (x.shape[-1],), eps=EPS)
+
+
+def modulate(x, shift, scale):  # x [B, T, D], shift/scale [B, D]
+    return x * (1 + scale[:, None, :]) + shift[:, None, :]
+
+
+def rms(x, w):
+    return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + EPS) * w
+
+
+class Attention(torch.nn.Module):
+    def __init__(self, qk_norm):
+        super().__init__()
+        self.hd = D // HEADS
+        self.q, self.k, self.v, self.o = (torch.nn.Linear(D, D) for _ in range(4))
+        self.qk_norm = qk_norm
+        self.qw = torch.nn.Parameter(torch.ones(self.hd))
+        self.kw = torch.nn.Parameter(torch.ones(self.hd))
+
+    def heads(self, x):  # [B, T, D] -> [B, H, T, hd]
+        return x.view(x.shape[0], x.shape[1], HEADS, self.hd).transpose(1, 2)
+
+    def kv(self, memory):
+        k, v = self.heads(self.k(memory)), self.heads(self.v(memory))
+        return (rms(k, self.kw) if self.qk_norm else k), v
+
+    def forward(self, x, kv=None):
+        q = self.heads(self.q(x))
+        if self.qk_norm:
+            q = rms(q, self.qw)
+        k, v = self.kv(x) if kv is None else kv
+        a = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(self.hd), dim=-1)
+        return self.o((a @ v).transpose(1, 2).reshape(x.shape))
+
+
+class Mlp(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.fc1, self.fc2 = torch.nn.Linear(D, HIDDEN), torch.nn.Linear(HIDDEN, D)
+
+    def forward(self, x):
+        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+
+
+class Orbit(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.adaln = torch.nn.Linear(D, 9 * D)
+        self.sa, self.ca, self.mlp = Attention(True), Attention(True), Mlp()
+
+    def forward(self, x, c, kv):
+        m = self.adaln(F.silu(c)).chunk(9, dim=1)
+        h = x + m[2][:, None] * self.sa(modulate(layer_norm(x), m[0], m[1]))
+        h = h + m[5][:, None] * self.ca(modulate(layer_norm(h), m[3], m[4]), kv)
+        return h + m[8][:, None] * self.mlp(modulate(layer_norm(h), m[6], m[7]))
+
+
+class Nova(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.norm1, self.norm3 = torch.nn.LayerNorm(D, eps=EPS), torch.nn.LayerNorm(D, eps=EPS)
+        self.adaln = torch.nn.Linear(D, 2 * D)
+        self.sa, self.ca, self.mlp = Attention(False), Attention(False), Mlp()
+        self.gate = torch.nn.Parameter(torch.zeros(D))
+
+    def forward(self, x, c, kv):
+        h = x + self.sa(self.norm1(x))
+        shift, scale = self.adaln(F.silu(c)).chunk(2, dim=1)
+        h = h + self.gate * self.ca(modulate(layer_norm(h), shift, scale), kv)
+        return h + self.mlp(self.norm3(h))
+
+
+class FlowNet(torch.nn.Module):
+    def __init__(self, block):
+        super().__init__()
+        self.inp = torch.nn.Linear(LATENT, D)
+        self.pos = torch.nn.Parameter(torch.zeros(1024, D))
+        self.t1, self.t2 = torch.nn.Linear(D, 4 * D), torch.nn.Linear(4 * D, D)
+        self.proj, self.norm = torch.nn.Linear(TEXT_DIM, D), torch.nn.LayerNorm(D, eps=EPS)
+        self.s1, self.s2 = torch.nn.Linear(D, D), torch.nn.Linear(D, D)
+        self.blocks = torch.nn.ModuleList([block() for _ in range(DEPTH)])
+        self.final_adaln, self.final = torch.nn.Linear(D, 2 * D), torch.nn.Linear(D, LATENT)
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(D // 2, dtype=torch.float32) / (D // 2))
+        self.register_buffer("freqs", freqs)
+
+    def prepare(self, text):  # text [B, L, E] -> (memory K/V per block, pooled [B, D])
+        memory = self.norm(self.proj(text))
+        pooled = 0.02 * self.s2(F.silu(self.s1(memory.mean(1))))
+        return [b.ca.kv(memory) for b in self.blocks], pooled
+
+    def velocity(self, z, t, cond):  # z [B, n, latent], t [B, 1]
+        kvs, pooled = cond
+        a = 1000.0 * t * self.freqs[None]
+        c = self.t2(F.silu(self.t1(torch.cat([torch.cos(a), torch.sin(a)], dim=1)))) + pooled
+        h = self.inp(z) + self.pos[: z.shape[1]][None]
+        for blk, kv in zip(self.blocks, kvs):
+            h = blk(h, c, kv)
+        shift, scale = self.final_adaln(F.silu(c)).chunk(2, dim=1)
+        return self.final(modulate(layer_norm(h), shift, scale))
+
+    def sample(self, text):  # text [1, L, E] -> z(1) [1, n, latent]
+        cond = self.prepare(torch.cat([text, torch.zeros_like(text)]))
+        z = torch.randn(1, FRAMES, LATENT)
+        for i in range(STEPS):
+            t = torch.full((2, 1), i / STEPS)
+            v = self.velocity(torch.cat([z, z]), t, cond)
+            z = z + (1.0 / STEPS) * (v[1:] + CFG * (v[:1] - v[1:]))
+        return z
+
+
+def randomize(net):
+    g = torch.Generator().manual_seed(7)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.copy_(0.05 * torch.randn(p.shape, generator=g))
+
+
+def timeit(fn, repetitions, min_time):
+    fn()
+    runs = []
+    for _ in range(repetitions):
+        n, start = 0, time.perf_counter()
+        while True:
+            fn()
+            n += 1
+            el = time.perf_counter() - start
+            if el >= min_time:
+                break
+        runs.append(el / n)
+    return statistics.median(runs)
+
+
+def torch_times(block, threads, reps, sample_reps):
+    """(velocity, sample) median seconds, measured in a child process whose OpenBLAS and OpenMP pools have
+    `threads` threads: torch.set_num_threads alone leaves Debian's pthreads OpenBLAS at one thread per core."""
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads))
+    res = subprocess.run([sys.executable, __file__, "--torch-worker", block, str(threads), str(reps), str(sample_reps)],
+                         env=env, check=True, capture_output=True, text=True)
+    return tuple(json.loads(res.stdout))
+
+
+def torch_worker(block, threads, reps, sample_reps):
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    net = FlowNet(Orbit if block == "orbit" else Nova)
+    randomize(net)
+    net.eval()
+    text = torch.randn(1, TOKENS, TEXT_DIM)
+    with torch.inference_mode():
+        cond = net.prepare(torch.cat([text, torch.zeros_like(text)]))
+        z2, t2 = torch.randn(2, FRAMES, LATENT), torch.full((2, 1), 0.5)
+        vel = timeit(lambda: net.velocity(z2, t2, cond), reps, 0.5)
+        smp = timeit(lambda: net.sample(text), sample_reps, 0.0)
+    return vel, smp
+
+
+def fcm_times(binary, threads, reps, sample_reps):
+    """{(block, 'velocity'|'euler'|'heun'): median seconds} from fcm_bench_flow at `threads`."""
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    out = {}
+    for pattern, r in ((f"BM_FlowVelocity<.*>/{threads}/0/", reps), (f"BM_FlowSample<.*>/{threads}/0/", sample_reps)):
+        res = subprocess.run([binary, f"--benchmark_filter={pattern}", "--benchmark_format=json",
+                              f"--benchmark_repetitions={r}", "--benchmark_report_aggregates_only=true"],
+                             env=env, check=True, capture_output=True, text=True)
+        for b in json.loads(res.stdout)["benchmarks"]:
+            if b.get("aggregate_name") != "median":
+                continue
+            name = b["run_name"]
+            block = "orbit" if "<Orbit" in name else "nova"
+            kind = "velocity" if "Velocity" in name else ("euler" if "Euler" in name else "heun")
+            scale = {"ms": 1e-3, "us": 1e-6, "ns": 1e-9, "s": 1.0}[b["time_unit"]]
+            out[(block, kind)] = b["real_time"] * scale
+    return out
+
+
+def main():
+    if len(sys.argv) == 6 and sys.argv[1] == "--torch-worker":
+        print(json.dumps(torch_worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))))
+        return 0
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("binary")
+    ap.add_argument("--repetitions", type=int, default=5)
+    ap.add_argument("--sample-repetitions", type=int, default=3)
+    ap.add_argument("--blocks", default="orbit,nova")
+    args = ap.parse_args()
+    blocks = args.blocks.split(",")
+    print(f"torch {torch.__version__}, OPENBLAS_CORETYPE={os.environ.get('OPENBLAS_CORETYPE', '(unset)')}, "
+          f"load {os.getloadavg()[0]:.2f}", flush=True)
+    fcm = {th: fcm_times(args.binary, th, args.repetitions, args.sample_repetitions) for th in (1, 2)}
+    tor = {(b, th): torch_times(b, th, args.repetitions, args.sample_repetitions) for b in blocks for th in (1, 2)}
+    print(f"load after {os.getloadavg()[0]:.2f}\n")
+    print("| what | fcm 1T | fcm 2T | torch 1T | torch 2T | best torch / best fcm |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for b in blocks:
+        for kind, label, k in (("velocity", "one velocity eval (batch 2)", 0), ("euler", "40-step CFG Euler sample", 1)):
+            f1, f2 = fcm[1][(b, kind)], fcm[2][(b, kind)]
+            t1, t2 = tor[(b, 1)][k], tor[(b, 2)][k]
+            unit, mul = ("ms", 1e3) if kind == "velocity" else ("s", 1.0)
+            print(f"| {b} {label} | {f1 * mul:.3g} {unit} | {f2 * mul:.3g} {unit} | {t1 * mul:.3g} {unit} | "
+                  f"{t2 * mul:.3g} {unit} | {min(t1, t2) / min(f1, f2):.2f} |")
+        for th in (1, 2):
+            if (b, "heun") in fcm[th]:
+                print(f"| {b} 40-step CFG Heun sample (fcm only), {th}T | {fcm[th][(b, 'heun')]:.3g} s | | | | |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
