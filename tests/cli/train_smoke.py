@@ -1,6 +1,6 @@
-"""End-to-end smoke test of `flowcomotion train` and `flowcomotion reconstruct` on real Bandai clips:
-a few stage-1 and stage-2 steps of a tiny model, resume, then a reconstruction whose shape and values are
-checked; plus the error paths a user hits first. Run by ctest (examples/CMakeLists.txt):
+"""End-to-end smoke test of `flowcomotion train`, `reconstruct` and `evaluate` on real Bandai clips: a few
+stage-1 (with distillation) and stage-2 steps of a tiny model, resume, a reconstruction whose shape and values
+are checked, the evaluation metrics of held-out clips; plus the error paths a user hits first. Run by ctest (examples/CMakeLists.txt):
     /usr/bin/python3 tests/cli/train_smoke.py --binary build/examples/flowcomotion --data-dir ../shared/data
 """
 import argparse
@@ -38,6 +38,7 @@ with tempfile.TemporaryDirectory() as tmp:
     cfg["optim"]["steps"] = 12
     cfg["log"]["checkpoint_every"] = 6
     cfg["data"]["max_clips"] = 4
+    cfg["distill"]["warmup_steps"] = 2
     cfg_path = os.path.join(tmp, "cfg.json")
     json.dump(cfg, open(cfg_path, "w"))
     out = os.path.join(tmp, "run")
@@ -47,12 +48,47 @@ with tempfile.TemporaryDirectory() as tmp:
     rows = list(csv.reader(open(log))) if os.path.exists(log) else []
     if len(rows) < 2:
         failures.append(f"stage 1 wrote no log rows to {log}")
+    else:
+        col = rows[0].index("dis") if "dis" in rows[0] else None
+        if col is None or not any(float(r[col]) > 0 for r in rows[1:]):
+            failures.append(f"stage 1 logged no distillation loss: {rows[:3]}")
+    if not os.path.exists(os.path.join(out, "stage1", "distill.safetensors")):
+        failures.append("stage 1 with distillation wrote no distill.safetensors")
+    # --resume continues from the checkpoint to a later step count.
+    cfg_more = dict(cfg, optim=dict(cfg["optim"], steps=14))
+    more_path = os.path.join(tmp, "cfg_more.json")
+    json.dump(cfg_more, open(more_path, "w"))
     # A second run without --resume must refuse to overwrite; with --resume it continues.
     p = run("train", "--stage", "1", "--config", cfg_path, "--data", bandai, "--out", out, want=2)
     if len(p.stderr.strip().splitlines()) != 1 or not p.stderr.startswith("flowcomotion: error:"):
         failures.append(f"refusing to overwrite should print one error line, got: {p.stderr!r}")
+    run("train", "--stage", "1", "--config", more_path, "--data", bandai, "--out", out, "--resume")
+    rows = list(csv.reader(open(log))) if os.path.exists(log) else []
+    if not rows or rows[-1][0] != "14":
+        failures.append(f"--resume did not continue to step 14: last row {rows[-1] if rows else None}")
     run("train", "--stage", "2", "--config", cfg_path, "--data", bandai, "--out", out)
-    for f in ("stage1/model.safetensors", "stage1/optimizer.safetensors", "stage2/model.safetensors"):
+    # Stage 3: the flow head on the frozen stage-2 model, with the held-out flow loss in its log.
+    cfg3 = dict(cfg, flow=dict(cfg["flow"], optim=dict(cfg["flow"]["optim"], steps=20), eval_every=10))
+    cfg3_path = os.path.join(tmp, "cfg3.json")
+    json.dump(cfg3, open(cfg3_path, "w"))
+    run("train", "--stage", "3", "--config", cfg3_path, "--data", bandai, "--out", out)
+    log3 = os.path.join(out, "stage3", "log.csv")
+    rows3 = list(csv.DictReader(open(log3))) if os.path.exists(log3) else []
+    held = [float(r["heldout_loss"]) for r in rows3 if r.get("heldout_loss")]
+    if len(held) != 2 or not all(np.isfinite(held)):
+        failures.append(f"stage 3 should log the held-out loss at steps 10 and 20, got {held}")
+    p = run("train", "--stage", "3", "--config", cfg3_path, "--data", bandai, "--out", out, want=2)
+    if "already holds a checkpoint" not in p.stderr:
+        failures.append(f"stage 3 rerun without --resume: {p.stderr!r}")
+    bad3 = dict(cfg3, flow=dict(cfg3["flow"], depth=3))
+    bad3_path = os.path.join(tmp, "bad3.json")
+    json.dump(bad3, open(bad3_path, "w"))
+    p = run("train", "--stage", "3", "--config", bad3_path, "--data", bandai, "--out", out, "--resume", want=2)
+    if "flow head differs" not in p.stderr:
+        failures.append(f"stage 3 resume with another head: {p.stderr!r}")
+    for f in ("stage1/model.safetensors", "stage1/optimizer.safetensors", "stage2/model.safetensors",
+              "stage3/model.safetensors", "stage3/optimizer.safetensors", "stage3/vocabulary.json",
+              "stage3/config.json"):
         if not os.path.exists(os.path.join(out, f)):
             failures.append(f"missing {f}")
 
@@ -65,6 +101,29 @@ with tempfile.TemporaryDirectory() as tmp:
             failures.append(f"reconstruction has shape {j.shape} or non-finite values")
     else:
         failures.append("reconstruct wrote nothing")
+
+    # evaluate: held-out clips, every metric present and plausible; --json written atomically.
+    mj = os.path.join(tmp, "metrics.json")
+    p = run("evaluate", "--model", out, "--data", bandai, "--max-clips", "3", "--json", mj)
+    try:
+        m = json.load(open(mj))
+        printed = json.loads(p.stdout)
+        if m != printed:
+            failures.append("evaluate: --json differs from what was printed")
+        for k in ("mpjpe_mm", "global_mpjpe_mm", "root_error_mm", "perplexity", "reconstruct_frames_per_s"):
+            if not (isinstance(m[k], float) and np.isfinite(m[k]) and m[k] > 0):
+                failures.append(f"evaluate: {k} = {m[k]!r}")
+        if m["clips"] != 3 or m["split"] != "test" or not 0 < m["codebook_usage"] <= 1:
+            failures.append(f"evaluate: clips {m['clips']}, split {m['split']}, usage {m['codebook_usage']}")
+        if set(m["block_rmse_std"]) != {"root_yaw_velocity", "root_velocity_xz", "root_height", "ric_positions",
+                                        "rot_6d", "local_velocity", "foot_contacts"}:
+            failures.append(f"evaluate: blocks {sorted(m['block_rmse_std'])}")
+    except (OSError, ValueError, KeyError) as e:
+        failures.append(f"evaluate: no usable metrics ({e}); stderr {p.stderr[-500:]!r}")
+    p = run("evaluate", "--model", out, "--data", bandai, "--json", os.path.join(tmp, "m.txt"), want=2)
+    if os.path.exists(os.path.join(tmp, "m.txt")) or len(p.stderr.strip().splitlines()) != 1:
+        failures.append(f"evaluate with a .txt output: {p.stderr!r}")
+    run("evaluate", "--model", os.path.join(tmp, "nothing"), "--data", bandai, want=2)
 
     # Bad input: an unknown config key names the key; nothing is created for the run.
     bad = dict(cfg, model=dict(cfg["model"], d_modle=3))
