@@ -1,10 +1,18 @@
-# The flowcomotion command-line tool (convert, view) and its end-to-end tests.
+# The flowcomotion command-line tool (convert, view, train, reconstruct, evaluate, generate, check-prompts),
+# the two library examples, and their end-to-end tests.
 find_package(CLI11 2.1 REQUIRED CONFIG)
 
 add_executable(flowcomotion flowcomotion.cpp)
 target_link_libraries(flowcomotion PRIVATE fcm::fcm fcm_build_flags CLI11::CLI11)
-target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_VERSION="${PROJECT_VERSION}")
+target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_VERSION="${PROJECT_VERSION}"
+  FCM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/flowcomotion-small")
 install(TARGETS flowcomotion RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+
+# minimal_generate: a motion from text in ~20 lines; variants: one prompt through several compile-time models.
+foreach(example minimal_generate variants)
+  add_executable(${example} ${example}.cpp)
+  target_link_libraries(${example} PRIVATE fcm::fcm fcm_build_flags)
+endforeach()
 
 if(FCM_BUILD_TESTS)
   # The same defaults as the C++ tests (tests/CMakeLists.txt); FCM_DATA_DIR / FCM_GOLDEN_DIR in the
@@ -31,5 +39,9 @@ if(FCM_BUILD_TESTS)
   add_test(NAME cli_train_reconstruct
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/train_smoke.py
       --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
-  set_tests_properties(cli_train_reconstruct PROPERTIES TIMEOUT 300)
+  # generate / check-prompts end to end (a tiny run trained by the tool itself), outputs and error paths.
+  add_test(NAME cli_generate
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/generate_test.py
+      --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
+  set_tests_properties(cli_train_reconstruct cli_generate PROPERTIES TIMEOUT 300)
 endif()

@@ -4,16 +4,22 @@
 //   flowcomotion convert --to {joints|features|bvh} [--skeleton {bandai|cmu|smpl22}] [--target-skeleton J.npy]
 //                        [--fps F] IN OUT
 //   flowcomotion view IN [--skeleton ...] [--fps F] [--caption TEXT] -o OUT.html
-//   flowcomotion train --stage {1|2} --config FILE --data DIR --out DIR [--resume]
+//   flowcomotion train --stage {1|2|3} --config FILE --data DIR --out DIR [--resume]
 //   flowcomotion reconstruct --model DIR [--skeleton ...] IN OUT.npy
+//   flowcomotion evaluate --model DIR --data DIR [--split {test|train}] [--stage {1|2}] [--max-clips N]
+//                         [--json FILE]
 //
 // train: representation stage 1 (encoder + representation + decoder) or 2 (decoder fine-tuning, stage 1's
 // model from OUT/stage1) on the training split of a Bandai-Namco data root DIR (dataset-1/, dataset-2/);
 // features are cached in OUT/cache. OUT gets config.json, Mean.npy / Std.npy (statistics of the stage 1
 // training features), stageN/{model,optimizer}.safetensors and stageN/log.csv; progress goes to stderr.
-// --resume continues stage N bit-exactly from its checkpoint. reconstruct: encodes and decodes IN (a .bvh
+// --resume continues stage N bit-exactly from its checkpoint. Stage 3 trains the text encoder and the flow
+// head (config "flow") on OUT's frozen stage 2 model (stage 1 if there is none) into OUT/stage3, logging the
+// held-out flow loss of the test takes. reconstruct: encodes and decodes IN (a .bvh
 // with --skeleton, joints or features .npy) with OUT's stage 2 model (stage 1 if there is none) and writes
 // the recovered joints (T', 22, 3), T' = the number of feature frames (one fewer than joint frames).
+// evaluate: reconstructs every clip of the Bandai split with the model (fcm/eval/reconstruction.hpp) and
+// prints MPJPE, root trajectory error, per-block feature error and codebook usage/perplexity as JSON.
 //
 // Inputs, told apart by extension and then by shape:
 //   IN.bvh                 motion capture, imported through the named skeleton preset (required) into SMPL-22
@@ -50,12 +56,15 @@
 // temporary file, and an existing OUT keeps its old contents.
 #include <CLI/CLI.hpp>
 
+#include <set>
+
 #if defined(__GLIBC__)
 #include <malloc.h>
 #endif
 
 #include "fcm/data/bandai.hpp"
 #include "fcm/data/cache.hpp"
+#include "fcm/eval/reconstruction.hpp"
 #include "fcm/io/npy.hpp"
 #include "fcm/motion/bvh.hpp"
 #include "fcm/motion/bvh_export.hpp"
@@ -63,8 +72,11 @@
 #include "fcm/motion/features.hpp"
 #include "fcm/motion/skeleton.hpp"
 #include "fcm/train/config.hpp"
+#include "fcm/train/flow_stage.hpp"
 #include "fcm/train/trainer.hpp"
 #include "fcm/viz/html_viewer.hpp"
+
+#include "cli_generate.hpp"
 
 #include <algorithm>
 #include <cmath>
@@ -306,6 +318,20 @@ void run_view(const ViewArgs& a) {
 
 constexpr const char* kFeatureCodeVersion = "bandai-features-1";
 
+// The run directory's model: stage 2 if it exists, else stage 1 (or the stage asked for).
+fs::path run_model_file(const fs::path& dir, const std::string& option, int stage = 0) {
+  if (!fs::is_directory(dir)) throw UsageError(option + " " + dir.string() + ": not a directory");
+  if (stage != 0) {
+    const fs::path f = dir / ("stage" + std::to_string(stage)) / "model.safetensors";
+    if (!fs::exists(f)) throw fcm::IoError(option + " " + dir.string() + ": no " + f.string());
+    return f;
+  }
+  fs::path f = dir / "stage2" / "model.safetensors";
+  if (!fs::exists(f)) f = dir / "stage1" / "model.safetensors";
+  if (!fs::exists(f)) throw fcm::IoError(option + " " + dir.string() + ": no stage2/ or stage1/model.safetensors");
+  return f;
+}
+
 struct TrainArgs {
   int stage = 1;
   std::string config, data, out;
@@ -376,6 +402,59 @@ void keep_freed_memory() {
 #endif
 }
 
+// Stage 3: the learned text encoder and the flow head on the frozen stage 2 (or stage 1) model of OUT,
+// trained on the training split, with the held-out flow loss of the test split in the log.
+template <class Block>
+void train_flow_with(const fcm::train::TrainConfig& cfg, const TrainArgs& a,
+                     const fcm::train::LatentEncoder<float>& encode, const fcm::data::BandaiDataset& train_ds,
+                     const fcm::data::BandaiDataset& test_ds, const motion::Normalizer& norm) {
+  namespace tr = fcm::train;
+  const fs::path stage_dir = fs::path(a.out) / "stage3";
+  fcm::data::BatchConfig bc;
+  bc.batch_size = cfg.flow.batch_size;
+  bc.bucket_width = cfg.data.bucket_width;
+  bc.crop.max_length = cfg.flow.max_length;
+  bc.seed = fcm::data::seed_of(cfg.seed, 3);
+  const fcm::data::Batcher<fcm::data::BandaiDataset> batcher(train_ds, bc, &norm);
+  fcm::data::BatchConfig hc = bc;
+  hc.seed = fcm::data::seed_of(cfg.seed, 0x74657374ULL);
+  const fcm::data::Batcher<fcm::data::BandaiDataset> heldout(test_ds, hc, &norm);
+  const fcm::text::Vocabulary vocab = a.resume ? fcm::text::Vocabulary::load(stage_dir / "vocabulary.json")
+                                               : tr::build_vocabulary(tr::all_captions(train_ds, 16), cfg.flow);
+  tr::FlowHead<Block> head(vocab, cfg.flow, cfg.model.z_dim());
+  fcm::initialize<float>(head, fcm::data::seed_of(cfg.seed, 3));
+  if (!a.resume) {
+    std::cerr << "flowcomotion: latent statistics over the training clips" << std::endl;
+    const auto [mean, sd] = tr::latent_statistics<float>(encode, cfg.model.z_dim(), batcher);
+    head.set_latent_statistics(mean, sd);
+  }
+  tr::FlowTrainer<Block, fcm::data::BandaiDataset> trainer(cfg, encode, head, batcher, &heldout);
+  if (a.resume) trainer.load(stage_dir);
+  fs::create_directories(stage_dir);
+  if (!a.resume) fcm::write_file_atomically(stage_dir / "config.json", tr::to_json(cfg).dump(2) + "\n");
+  std::ofstream csv(stage_dir / "log.csv", a.resume ? std::ios::app : std::ios::trunc);
+  if (!csv) throw fcm::IoError((stage_dir / "log.csv").string() + ": cannot open for writing");
+  csv.seekp(0, std::ios::end);
+  trainer.set_log(&csv);
+  trainer.set_progress(&std::cerr);
+  trainer.run(cfg.flow.optim.steps, stage_dir);
+}
+
+template <class R>
+void train_stage3_with(const fcm::train::TrainConfig& cfg, const TrainArgs& a, const fcm::data::BandaiDataset& train_ds,
+                       const fcm::data::BandaiDataset& test_ds) {
+  namespace tr = fcm::train;
+  const fs::path out = a.out;
+  const motion::Normalizer norm = run_normalizer(out, cfg.data.feat_bias);
+  tr::Autoencoder<R> rep(cfg.model);
+  fcm::load_module<float>(run_model_file(out, "--out"), rep);
+  const tr::LatentEncoder<float> encode = tr::frozen_encoder(rep);
+  if (cfg.flow.block == tr::FlowBlockKind::Orbit)
+    train_flow_with<fcm::OrbitBlock<float>>(cfg, a, encode, train_ds, test_ds, norm);
+  else
+    train_flow_with<fcm::NovaBlock<float>>(cfg, a, encode, train_ds, test_ds, norm);
+}
+
 void run_train(const TrainArgs& a) {
   namespace tr = fcm::train;
   keep_freed_memory();
@@ -386,15 +465,27 @@ void run_train(const TrainArgs& a) {
     throw UsageError("--resume: no checkpoint in " + stage_dir.string());
   if (!a.resume && fs::exists(stage_dir / "model.safetensors"))
     throw UsageError(stage_dir.string() + " already holds a checkpoint (pass --resume to continue it)");
-  if (a.stage == 2 && !fs::exists(out / "stage1" / "model.safetensors"))
-    throw UsageError("--stage 2 needs stage 1's model in " + (out / "stage1").string() + " (run --stage 1 first)");
-  if (a.stage == 2 || a.resume) {
+  if (a.stage >= 2 && !fs::exists(out / "stage1" / "model.safetensors"))
+    throw UsageError("--stage " + std::to_string(a.stage) + " needs stage 1's model in " + (out / "stage1").string() +
+                     " (run --stage 1 first)");
+  if (a.stage >= 2 || a.resume) {
     // The run's model must be the one the earlier stage trained: compare with the recorded configuration.
     const tr::TrainConfig recorded = tr::load_config(out / "config.json");
     if (tr::to_json(recorded)["model"] != tr::to_json(cfg)["model"] ||
         recorded.representation != cfg.representation)
       throw UsageError("--config " + a.config + ": the model differs from the one recorded in " +
                        (out / "config.json").string());
+  }
+  if (a.stage == 3 && a.resume) {
+    // The flow head being resumed must be the one stage 3 started (its architecture; steps may change).
+    const auto head_of = [](const tr::TrainConfig& c) {
+      nlohmann::json f = tr::to_json(c)["flow"];
+      for (const char* k : {"optim", "eval_every", "eval_batches", "sample_steps", "solver", "cfg_scale"}) f.erase(k);
+      return f;
+    };
+    if (head_of(tr::load_config(stage_dir / "config.json")) != head_of(cfg))
+      throw UsageError("--config " + a.config + ": the flow head differs from the one recorded in " +
+                       (stage_dir / "config.json").string());
   }
   std::vector<fcm::data::BandaiClip> clips =
       fcm::data::bandai_subset(fcm::data::list_bandai_corpus(a.data), fcm::data::Split::train);
@@ -407,6 +498,21 @@ void run_train(const TrainArgs& a) {
                                 [](const fs::path& p) { return tr::bandai_clip_features(p); });
   std::cerr << "flowcomotion: loading " << clips.size() << " clips" << std::endl;
   const fcm::data::BandaiDataset ds(clips, cache.as_processor(), fcm::data::BandaiDatasetConfig{0, 16, 4});
+  if (a.stage == 3) {
+    std::vector<fcm::data::BandaiClip> test =
+        fcm::data::bandai_subset(fcm::data::list_bandai_corpus(a.data), fcm::data::Split::test);
+    if (cfg.data.max_clips > 0 && static_cast<Index>(test.size()) > cfg.data.max_clips)
+      test.resize(static_cast<size_t>(cfg.data.max_clips));
+    if (test.empty()) throw fcm::FormatError("--data " + a.data + ": no held-out clips found");
+    std::cerr << "flowcomotion: loading " << test.size() << " held-out clips" << std::endl;
+    const fcm::data::BandaiDataset test_ds(test, cache.as_processor(), fcm::data::BandaiDatasetConfig{0, 16, 4});
+    switch (cfg.representation) {
+      case tr::RepresentationKind::Hybrid: train_stage3_with<fcm::HybridRepr<float>>(cfg, a, ds, test_ds); break;
+      case tr::RepresentationKind::Latent: train_stage3_with<fcm::LatentOnlyRepr<float>>(cfg, a, ds, test_ds); break;
+      case tr::RepresentationKind::Token: train_stage3_with<fcm::TokenOnlyRepr<float>>(cfg, a, ds, test_ds); break;
+    }
+    return;
+  }
   switch (cfg.representation) {
     case tr::RepresentationKind::Hybrid: train_with<fcm::HybridRepr<float>>(cfg, a, ds); break;
     case tr::RepresentationKind::Latent: train_with<fcm::LatentOnlyRepr<float>>(cfg, a, ds); break;
@@ -424,50 +530,74 @@ Matrix<double> reconstruct_with(const fcm::train::TrainConfig& cfg, const fs::pa
                                 const motion::Normalizer& norm, const Matrix<double>& features) {
   fcm::train::Autoencoder<R> model(cfg.model);
   fcm::load_module<float>(model_file, model);
-  // Windows of max_length frames, one batch; a last window shorter than the encoder's minimum is taken
-  // from the end so that it still has enough frames, and only its new rows are kept.
-  const Index T = features.rows(), W = cfg.data.max_length, minf = fcm::kVaeMinFrames;
-  if (T < minf) throw fcm::FormatError("the input has " + std::to_string(T) + " feature frames, needs at least " + std::to_string(minf));
-  std::vector<Index> starts, lengths;
-  for (Index s = 0; s < T; s += W) {
-    const Index len = std::min(W, T - s);
-    if (len < minf) {
-      starts.push_back(T - minf);
-      lengths.push_back(minf);
-    } else {
-      starts.push_back(s);
-      lengths.push_back(len);
-    }
+  try {
+    return fcm::eval::reconstruct_clip(model, norm, features, cfg.data.max_length).features;
+  } catch (const fcm::ShapeError& e) {
+    throw fcm::FormatError(std::string("the input cannot be reconstructed: ") + e.what());
   }
-  const Index B = static_cast<Index>(starts.size()), P = *std::max_element(lengths.begin(), lengths.end());
-  Matrix<float> x = Matrix<float>::Zero(B * P, motion::kFeatureDim);
-  for (Index b = 0; b < B; ++b) {
-    auto rows = x.middleRows(b * P, lengths[b]);
-    rows = features.middleRows(starts[b], lengths[b]).cast<float>();
-    norm.normalize(rows);
+}
+
+// ---- evaluate --------------------------------------------------------------------------------------------
+struct EvaluateArgs {
+  std::string model, data, json;
+  std::string split = "test";
+  int stage = 0;
+  Index max_clips = 0;
+};
+
+template <class R>
+fcm::eval::ReconstructionMetrics evaluate_with(const fcm::train::TrainConfig& cfg, const fs::path& model_file,
+                                               const fs::path& dir, const std::vector<fcm::data::BandaiClip>& clips) {
+  fcm::train::Autoencoder<R> model(cfg.model);
+  fcm::load_module<float>(model_file, model);
+  const motion::Normalizer plain = motion::Normalizer::load(dir / "Mean.npy", dir / "Std.npy");
+  const motion::Normalizer norm = plain.with_feature_bias(cfg.data.feat_bias);
+  const Index K = cfg.representation == fcm::train::RepresentationKind::Latent ? 0 : cfg.model.codebook_size;
+  fcm::eval::ReconstructionEvaluator ev(plain.stddev(), K);
+  for (size_t i = 0; i < clips.size(); ++i) {
+    const Matrix<double> f = fcm::train::bandai_clip_features(clips[i].path).cast<double>();
+    if (f.rows() < fcm::kVaeMinFrames) continue;
+    ev.add(f, fcm::eval::reconstruct_clip(model, norm, f, cfg.data.max_length));
+    if ((i + 1) % 50 == 0) std::cerr << "flowcomotion: evaluated " << (i + 1) << "/" << clips.size() << " clips" << std::endl;
   }
-  const fcm::Padding pad(P, lengths);
-  Matrix<float> y = model.reconstruct(x, pad);
-  Matrix<double> outf(T, motion::kFeatureDim);
-  for (Index b = 0; b < B; ++b) {
-    Matrix<double> rows = y.middleRows(b * P, lengths[b]).cast<double>();
-    norm.denormalize(rows);
-    const Index from = b * W;  // this window's first new frame
-    outf.middleRows(from, T - from < lengths[b] ? T - from : lengths[b]) =
-        rows.bottomRows(T - from < lengths[b] ? T - from : lengths[b]);
+  return ev.finish();
+}
+
+void run_evaluate(const EvaluateArgs& a) {
+  namespace tr = fcm::train;
+  const fs::path dir = a.model;
+  const fs::path model_file = run_model_file(dir, "--model", a.stage);
+  if (!a.json.empty()) check_output(a.json, ".json", "metrics");
+  if (!fs::is_directory(a.data)) throw UsageError("--data " + a.data + ": not a directory");
+  const tr::TrainConfig cfg = tr::load_config(dir / "config.json");
+  std::vector<fcm::data::BandaiClip> clips = fcm::data::bandai_subset(
+      fcm::data::list_bandai_corpus(a.data), a.split == "test" ? fcm::data::Split::test : fcm::data::Split::train);
+  if (a.max_clips > 0 && static_cast<Index>(clips.size()) > a.max_clips) clips.resize(static_cast<size_t>(a.max_clips));
+  if (clips.empty()) throw fcm::FormatError("--data " + a.data + ": no " + a.split + " clips found");
+  fcm::eval::ReconstructionMetrics m;
+  switch (cfg.representation) {
+    case tr::RepresentationKind::Hybrid: m = evaluate_with<fcm::HybridRepr<float>>(cfg, model_file, dir, clips); break;
+    case tr::RepresentationKind::Latent: m = evaluate_with<fcm::LatentOnlyRepr<float>>(cfg, model_file, dir, clips); break;
+    case tr::RepresentationKind::Token: m = evaluate_with<fcm::TokenOnlyRepr<float>>(cfg, model_file, dir, clips); break;
   }
-  return outf;
+  nlohmann::json blocks = nlohmann::json::object();
+  for (size_t k = 0; k < motion::kFeatureBlocks.size(); ++k) blocks[motion::kFeatureBlocks[k].name] = m.block_rmse[k];
+  const nlohmann::json j = {{"model", model_file.string()}, {"representation", tr::to_string(cfg.representation)},
+                            {"split", a.split}, {"clips", m.clips}, {"frames", m.frames},
+                            {"mpjpe_mm", m.mpjpe_mm}, {"global_mpjpe_mm", m.global_mpjpe_mm},
+                            {"root_error_mm", m.root_error_mm}, {"block_rmse_std", blocks},
+                            {"codebook_size", m.codebook_size}, {"codebook_usage", m.codebook_usage},
+                            {"perplexity", m.perplexity}, {"reconstruct_frames_per_s", m.frames_per_s}};
+  std::cout << j.dump(2) << std::endl;
+  if (!a.json.empty()) fcm::write_file_atomically(a.json, j.dump(2) + "\n");
 }
 
 void run_reconstruct(const ReconstructArgs& a) {
   namespace tr = fcm::train;
   check_output(a.out, ".npy", "joints");
   const fs::path dir = a.model;
-  if (!fs::is_directory(dir)) throw UsageError("--model " + a.model + ": not a directory");
+  const fs::path model_file = run_model_file(dir, "--model");
   const tr::TrainConfig cfg = tr::load_config(dir / "config.json");
-  fs::path model_file = dir / "stage2" / "model.safetensors";
-  if (!fs::exists(model_file)) model_file = dir / "stage1" / "model.safetensors";
-  if (!fs::exists(model_file)) throw fcm::IoError("--model " + a.model + ": no stage2/ or stage1/model.safetensors");
   const motion::Normalizer norm = run_normalizer(dir, cfg.data.feat_bias);
   const Motion m = read_motion(a.in, a.skeleton, std::nullopt);
   Matrix<double> features;
@@ -560,10 +690,12 @@ int main(int argc, char** argv) {
   viewer->add_option("-o,--output", view.out, "output .html file")->required();
 
   TrainArgs train_args;
-  CLI::App* train = app.add_subcommand("train", "train representation stage 1 or 2 on a Bandai-Namco data root");
-  train->add_option("--stage", train_args.stage, "1: encoder, representation and decoder; 2: decoder fine-tuning")
+  CLI::App* train = app.add_subcommand("train", "train stage 1, 2 (representation) or 3 (flow head) on a Bandai-Namco data root");
+  train->add_option("--stage", train_args.stage,
+                    "1: encoder, representation and decoder; 2: decoder fine-tuning; 3: text encoder and flow head "
+                    "on the frozen representation")
       ->required()
-      ->check(CLI::IsMember({1, 2}));
+      ->check(CLI::IsMember({1, 2, 3}));
   train->add_option("--config", train_args.config, "JSON training configuration (see configs/tiny.json)")->required();
   train->add_option("--data", train_args.data, "data root holding dataset-1/ and dataset-2/")->required();
   train->add_option("--out", train_args.out, "run directory (config, statistics, cache, checkpoints, logs)")->required();
@@ -578,11 +710,34 @@ int main(int argc, char** argv) {
   reconstruct->add_option("IN", rec_args.in, "input: .bvh, or .npy of shape (T, 22, 3) or (T, 263)")->required();
   reconstruct->add_option("OUT", rec_args.out, "output joints .npy of shape (T, 22, 3)")->required();
 
+  EvaluateArgs eval_args;
+  CLI::App* evaluate = app.add_subcommand(
+      "evaluate", "reconstruct every clip of a Bandai-Namco split with a trained model; print the metrics as JSON");
+  evaluate->add_option("--model", eval_args.model, "run directory written by flowcomotion train")->required();
+  evaluate->add_option("--data", eval_args.data, "data root holding dataset-1/ and dataset-2/")->required();
+  evaluate->add_option("--split", eval_args.split, "which clips: the held-out takes (test) or the training ones")
+      ->check(CLI::IsMember({"test", "train"}));
+  evaluate->add_option("--stage", eval_args.stage, "evaluate stage1/ or stage2/ (default: stage 2 if present)")
+      ->check(CLI::IsMember({1, 2}));
+  evaluate->add_option("--max-clips", eval_args.max_clips, "evaluate only the first N clips of the split")
+      ->check(CLI::PositiveNumber);
+  evaluate->add_option("--json", eval_args.json, "also write the metrics to this .json file");
+
+  fcm_cli::GenerateArgs gen_args;
+  CLI::App* generate = app.add_subcommand("generate", "generate motions from text with a trained model; write .bvh, .npy or .html");
+  fcm_cli::add_generate_options(*generate, gen_args);
+  fcm_cli::CheckPromptsArgs prompt_args;
+  CLI::App* check_prompts = app.add_subcommand(
+      "check-prompts", "score a trained model on kinematic prompt checks (turn side, waving hand, walking direction)");
+  fcm_cli::add_check_prompts_options(*check_prompts, prompt_args);
+
   // CLI11 would call an unknown command "A subcommand is required"; name it instead.
-  if (argc > 1 && argv[1][0] != '-' && std::string(argv[1]) != "convert" && std::string(argv[1]) != "view" &&
-      std::string(argv[1]) != "train" && std::string(argv[1]) != "reconstruct")
+  const std::set<std::string> commands = {"convert", "view", "train", "reconstruct", "evaluate",
+                                          "generate", "check-prompts"};
+  if (argc > 1 && argv[1][0] != '-' && !commands.count(argv[1]))
     return fail("unknown command '" + std::string(argv[1]) +
-                    "' (expected convert, view, train or reconstruct; see flowcomotion --help)",
+                    "' (expected convert, view, train, reconstruct, evaluate, generate or check-prompts; see "
+                    "flowcomotion --help)",
                 2);
   try {
     app.parse(argc, argv);
@@ -597,6 +752,9 @@ int main(int argc, char** argv) {
                              : viewer->parsed() ? "flowcomotion view --help"
                              : train->parsed() ? "flowcomotion train --help"
                              : reconstruct->parsed() ? "flowcomotion reconstruct --help"
+                             : evaluate->parsed() ? "flowcomotion evaluate --help"
+                             : generate->parsed() ? "flowcomotion generate --help"
+                             : check_prompts->parsed() ? "flowcomotion check-prompts --help"
                                                 : "flowcomotion --help";
     return fail(std::string(e.what()) + " (see " + help + ")", 2);
   }
@@ -612,11 +770,19 @@ int main(int argc, char** argv) {
     } else if (reconstruct->parsed()) {
       if (*rec_skel_opt) rec_args.skeleton = rec_skeleton;
       run_reconstruct(rec_args);
+    } else if (evaluate->parsed()) {
+      run_evaluate(eval_args);
+    } else if (generate->parsed()) {
+      fcm_cli::run_generate(gen_args);
+    } else if (check_prompts->parsed()) {
+      fcm_cli::run_check_prompts(prompt_args);
     } else {
       if (*view_skel_opt) view.skeleton = view_skeleton;
       if (*view_fps_opt) view.fps = view_fps;
       run_view(view);
     }
+  } catch (const fcm_cli::UsageError& e) {
+    return fail(e.what(), 2);
   } catch (const UsageError& e) {
     return fail(e.what(), 2);
   } catch (const std::bad_alloc&) {

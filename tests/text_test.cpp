@@ -257,7 +257,7 @@ WordTextEncoder<T> tiny_encoder(const fcm::text::WordTextEncoderConfig& cfg = ti
 
 }  // namespace
 
-TEST_CASE("WordTextEncoder gives features [B*L, dim] with L the longest caption and zero padding", "[text]") {
+TEST_CASE("WordTextEncoder gives B times L feature rows, L the longest caption, and zero padding", "[text]") {
   const auto enc = tiny_encoder<double>();
   const Words captions{"a person waves", "a person walks forward then turns left", "someone waves"};
   const auto out = enc.encode(captions);

@@ -1,7 +1,7 @@
 // Kinematic prompt checks: does a generated motion do what its prompt says, judged from the joints alone
 // (no learned evaluator, so the checks cannot share a model's blind spots). Three attributes:
 //
-//   turn       net change of the body's facing direction (yaw about +Y) over the clip: "left" | "right" | "none"
+//   turn       the dominant change of the body's facing direction (yaw about +Y): "left" | "right" | "none"
 //   hand       which wrist travels more relative to the body: "left" | "right" | "both"
 //   direction  displacement of the root along the facing direction: "forward" | "backward" | "none"
 //
@@ -10,7 +10,7 @@
 // HumanML3D's: across = (right hip - left hip) + (right shoulder - left shoulder) in the ground plane,
 // forward = up x across = (across.z, 0, -across.x), yaw = atan2(forward.x, forward.z) (0 facing +Z). A LEFT
 // turn moves the facing direction from +Z towards +X (the character's left at frame 0), which is a
-// positive rotation about +Y: yaw increases. So root_yaw_change > 0 is a left turn, < 0 a right turn.
+// positive rotation about +Y: yaw increases. So a yaw change > 0 is a left turn, < 0 a right turn.
 // Validated on real Bandai-Namco clips (dataset-2 walk-turn-left / -right, wave-*-hand(s), raise-up-*;
 // dataset-1 walk / walk-back) in tests/model_test.cpp.
 //
@@ -35,11 +35,13 @@ namespace fcm::eval {
 inline constexpr int kLeftWrist = 20;
 inline constexpr int kRightWrist = 21;
 
-// Decision thresholds. Defaults chosen on the real clips named above: every Bandai turn is > 60 deg, every
-// walk (forward or back) travels > 1 m, and a one-hand wave moves the other wrist < 0.45 times as far.
+// Decision thresholds, set from the real clips named above (docs/generate.md has the measured ranges): Bandai
+// turns reach > 85 deg and straight walks and runs stay within 34 deg; walks forward or back travel > 1.1 m
+// and standing clips < 0.1 m; a one-hand wave or raise moves the other wrist at most 0.35 times as far, a
+// two-hand one at least 0.59 times.
 struct KinematicThresholds {
-  double min_turn_rad = 0.5236;   // 30 deg: |yaw change| below this is "none"
-  double both_hands_ratio = 0.6;  // min / max wrist travel >= this is "both"
+  double min_turn_rad = 0.7854;   // 45 deg: |dominant yaw change| below this is "none"
+  double both_hands_ratio = 0.5;  // min / max wrist travel >= this is "both"
   double min_travel_m = 0.3;      // |forward displacement| below this is "none"
 };
 
@@ -73,17 +75,32 @@ inline double facing_yaw(const Matrix<double>& joints, Index t) {
   return std::atan2(az, -ax);  // forward = (az, 0, -ax): atan2(forward.x, forward.z)
 }
 
-// Net yaw change from frame 0 to the last frame (radians; > 0 = turned left), unwrapped frame by frame, so
-// a turn of more than half a circle keeps its sign.
-inline double root_yaw_change(const Matrix<double>& joints) {
-  prompt_detail::check_joints("root_yaw_change", joints);
-  double total = 0, prev = facing_yaw(joints, 0);
+// The facing yaw of every frame relative to frame 0 (radians, > 0 = turned left), unwrapped frame by frame
+// so that a turn of more than half a circle keeps its sign. [T]
+inline std::vector<double> relative_yaw(const Matrix<double>& joints) {
+  prompt_detail::check_joints("relative_yaw", joints);
+  std::vector<double> out(static_cast<size_t>(joints.rows()), 0.0);
+  double prev = facing_yaw(joints, 0);
   for (Index t = 1; t < joints.rows(); ++t) {
     const double y = facing_yaw(joints, t);
-    total += prompt_detail::wrap(y - prev);
+    out[static_cast<size_t>(t)] = out[static_cast<size_t>(t - 1)] + prompt_detail::wrap(y - prev);
     prev = y;
   }
-  return total;
+  return out;
+}
+
+// Net yaw change from frame 0 to the last frame (radians; > 0 = turned left).
+inline double root_yaw_change(const Matrix<double>& joints) { return relative_yaw(joints).back(); }
+
+// The turn that dominates the clip: the relative yaw of largest magnitude, with its sign (radians; > 0 =
+// left). The turn check uses it rather than the net change because a clip may turn and then turn back:
+// Bandai's walk-turn-right_normal_004 turns right by 108 deg, then turns around to its left at the end,
+// a net +78 deg.
+inline double dominant_yaw_change(const Matrix<double>& joints) {
+  double best = 0;
+  for (double y : relative_yaw(joints))
+    if (std::abs(y) > std::abs(best)) best = y;
+  return best;
 }
 
 // Root (pelvis) displacement along the facing direction, summed over frames (metres; > 0 = forward). Each
@@ -155,7 +172,7 @@ struct Classification {
 };
 
 inline Classification classify_turn(const Matrix<double>& joints, const KinematicThresholds& th = {}) {
-  const double y = root_yaw_change(joints);
+  const double y = dominant_yaw_change(joints);
   return {y > th.min_turn_rad ? "left" : y < -th.min_turn_rad ? "right" : "none", y};
 }
 

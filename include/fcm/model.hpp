@@ -1,0 +1,478 @@
+// The library's front door: a trained run directory as one object that turns text into motion.
+//
+//   fcm::PaperOrbit model = fcm::PaperOrbit::load("models/flowcomotion-small");
+//   fcm::Generated g = model.generate("a person walks forward, then turns left", 120, /*seed=*/7);
+//   // g.joints [120, 66] SMPL-22 metres at 20 fps, g.features [120, 263] HumanML3D features
+//
+// Pipeline (docs/generate.md):
+//   text   -> WordTextEncoder -> features [B*L, text_dim]                                      "text"
+//   z0 [B*n, z_dim] ~ N(0, I), n = floor(T / 4) -> Generator (flow ODE with CFG, or diffusion)   "sampling"
+//   -> FlowHead::denormalize_latent -> Autoencoder::decode -> Normalizer::denormalize
+//   -> features [T, 263] -> motion::recover_from_ric -> joints [T, 66]                          "decoding"
+// One joint frame per feature frame (recover_from_ric); the decoder returns exactly T frames for
+// floor(T / 4) latent frames, so any T in [min_frames(), max_frames()] is generated as asked.
+//
+// Model<R, Block, Generator>: R the representation (HybridRepr<float> = the paper's, LatentOnlyRepr /
+// TokenOnlyRepr = Table 3's ablation rows), Block the flow block (OrbitBlock / NovaBlock), Generator the
+// sampler (FlowMatching<Euler<float>> = the paper's 40 Euler steps, FlowMatching<Heun/Midpoint/RK4<float>>,
+// or Diffusion<float>, Table 4's baseline). The three must agree on the scalar. AnyModel picks the type at
+// run time from the run directory and a solver name (the CLI's way).
+//
+// Seeds. Sample b's z0 is drawn from fcm::Rng(seed_b) on its own latent rows, row by row, exactly what
+// FlowMatching::sample draws for a batch of one. So a request gives the same motion alone or inside any
+// batch, up to float rounding: a padded batch runs the same operations on longer rows, and GEMM blocking
+// may order a sum differently (tests/model_test.cpp bounds the difference). The flow ODE has no other
+// randomness. Diffusion's DDPM / DDIM eta > 0 also draws step noise for the whole batch from one stream
+// seeded by all the batch's seeds, so there a batch is not the same as its requests one by one.
+// Same seed, inputs, options and thread count: bit-identical output.
+#pragma once
+
+#include "fcm/core/tensor.hpp"
+#include "fcm/flow/blocks.hpp"
+#include "fcm/flow/diffusion.hpp"
+#include "fcm/flow/flow_matching.hpp"
+#include "fcm/flow/solver.hpp"
+#include "fcm/io/atomic_file.hpp"
+#include "fcm/io/checkpoint.hpp"
+#include "fcm/motion/features.hpp"
+#include "fcm/repr/representation.hpp"
+#include "fcm/repr/vae.hpp"
+#include "fcm/text/vocabulary.hpp"
+#include "fcm/train/autoencoder.hpp"
+#include "fcm/train/config.hpp"
+#include "fcm/train/flow_head.hpp"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <filesystem>
+#include <functional>
+#include <memory>
+#include <optional>
+#include <stdexcept>
+#include <string>
+#include <type_traits>
+#include <utility>
+#include <vector>
+
+namespace fcm {
+
+struct GenerateOptions {
+  int steps = 0;                    // solver (or denoising) steps; 0: the run's flow.sample_steps
+  std::optional<double> cfg_scale;  // guidance scale s >= 0 (1 = conditional only); unset: the run's flow.cfg_scale
+  std::function<void(int done, int total)> progress;  // after every solver step (e.g. a progress bar)
+};
+
+struct GenerateRequest {
+  std::string text;
+  Index frames = 0;  // motion frames at 20 fps
+  std::uint64_t seed = 0;
+};
+
+// Wall-clock seconds of each phase of the call that produced a motion (a batch shares one set).
+struct GenerationTimes {
+  double text = 0, sampling = 0, decoding = 0;
+  double total() const { return text + sampling + decoding; }
+};
+
+struct Generated {
+  std::string caption;
+  Index frames = 0;
+  std::uint64_t seed = 0;
+  Matrix<double> features;  // [T, 263] HumanML3D features (not normalised)
+  Matrix<double> joints;    // [T, 66] SMPL-22 joint positions, metres, Y up, facing +Z at frame 0, 20 fps
+  GenerationTimes seconds;
+};
+
+namespace model_detail {
+
+template <class>
+inline constexpr bool always_false = false;
+
+template <class R>
+constexpr train::RepresentationKind representation_kind() {
+  using T = typename R::Scalar;
+  if constexpr (std::is_same_v<R, HybridRepr<T>>) return train::RepresentationKind::Hybrid;
+  else if constexpr (std::is_same_v<R, LatentOnlyRepr<T>>) return train::RepresentationKind::Latent;
+  else if constexpr (std::is_same_v<R, TokenOnlyRepr<T>>) return train::RepresentationKind::Token;
+  else static_assert(always_false<R>, "fcm::Model: R must be HybridRepr<T>, LatentOnlyRepr<T> or TokenOnlyRepr<T> (what a run directory records)");
+}
+
+template <class Block>
+constexpr train::FlowBlockKind block_kind() {
+  using T = typename Block::Scalar;
+  if constexpr (std::is_same_v<Block, OrbitBlock<T>>) return train::FlowBlockKind::Orbit;
+  else if constexpr (std::is_same_v<Block, NovaBlock<T>>) return train::FlowBlockKind::Nova;
+  else static_assert(always_false<Block>, "fcm::Model: Block must be OrbitBlock<T> or NovaBlock<T>");
+}
+
+// How each generator is built from the run's stage-3 configuration and the call's options.
+template <class G>
+struct GeneratorTraits {
+  static_assert(always_false<G>, "fcm::Model: Generator must be FlowMatching<Solver> or Diffusion<T>");
+};
+
+template <class S>
+struct GeneratorTraits<FlowMatching<S>> {
+  using Scalar = typename S::Scalar;
+  static constexpr bool stochastic = false;
+  static constexpr const char* objective = "flow_matching";
+  static std::string name() { return std::string("flow matching, ") + S::name; }
+  static FlowMatching<S> make(const train::FlowStageConfig& f, int steps, double cfg_scale) {
+    FlowMatchingConfig c = train::flow_matching_config(f);
+    c.steps = steps;
+    c.cfg_scale = cfg_scale;
+    c.cfg = cfg_scale != 1.0;
+    return FlowMatching<S>(c);
+  }
+};
+
+template <class T>
+struct GeneratorTraits<Diffusion<T>> {
+  using Scalar = T;
+  static constexpr bool stochastic = true;
+  static constexpr const char* objective = "diffusion";
+  static std::string name() { return "diffusion (DDPM)"; }
+  static Diffusion<T> make(const train::FlowStageConfig& f, int steps, double cfg_scale) {
+    DiffusionConfig c;
+    c.steps = steps;
+    c.cfg_scale = cfg_scale;
+    c.cfg = cfg_scale != 1.0;
+    c.p_uncond = f.p_uncond;
+    return Diffusion<T>(c);
+  }
+};
+
+// dir / name must be a file; the message names both.
+inline void require_file(const std::filesystem::path& dir, const std::string& name, const std::string& hint = "") {
+  std::error_code ec;
+  if (!std::filesystem::is_regular_file(dir / name, ec))
+    throw IoError("model directory '" + dir.string() + "': no " + name + (hint.empty() ? "" : " (" + hint + ")"));
+}
+
+// One 64-bit value from several seeds (splitmix64 steps), for the batch-wide diffusion noise stream.
+inline std::uint64_t mix_seeds(const std::vector<GenerateRequest>& req) {
+  std::uint64_t h = 0x9e3779b97f4a7c15ULL;
+  for (const auto& r : req) {
+    h ^= r.seed + 0x9e3779b97f4a7c15ULL + (h << 6) + (h >> 2);
+    h = (h ^ (h >> 30)) * 0xbf58476d1ce4e5b9ULL;
+    h = (h ^ (h >> 27)) * 0x94d049bb133111ebULL;
+    h ^= h >> 31;
+  }
+  return h;
+}
+
+inline double seconds_since(std::chrono::steady_clock::time_point t0) {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+}
+
+}  // namespace model_detail
+
+template <class R, class Block, class Generator>
+class Model {
+  using Traits = model_detail::GeneratorTraits<Generator>;
+
+ public:
+  using Scalar = typename R::Scalar;
+  using Repr = R;
+  using BlockType = Block;
+  using GeneratorType = Generator;
+  using Head = train::FlowHead<Block>;
+  using Request = GenerateRequest;
+  using Options = GenerateOptions;
+  static_assert(std::is_same_v<Scalar, typename Block::Scalar> && std::is_same_v<Scalar, typename Traits::Scalar>,
+                "fcm::Model: the representation, the block and the generator must use the same scalar");
+
+  // A run directory written by `flowcomotion train` (stages 1, optionally 2, and 3):
+  //   config.json, Mean.npy, Std.npy, stage2/model.safetensors (else stage1/), stage3/{model.safetensors,
+  //   vocabulary.json, config.json}
+  // Throws IoError for a missing directory or file, FormatError / std::invalid_argument (from the readers)
+  // for a corrupt one, std::invalid_argument when the run's representation, block or training objective
+  // is not this type's; every message names the file.
+  static Model load(const std::filesystem::path& dir) {
+    namespace fs = std::filesystem;
+    using model_detail::require_file;
+    std::error_code ec;
+    if (!fs::is_directory(dir, ec)) throw IoError("model directory '" + dir.string() + "': not a directory");
+    const fs::path top = dir / "config.json", s3 = dir / "stage3";
+    require_file(dir, "config.json", "not a run directory written by flowcomotion train");
+    const train::TrainConfig recorded = train::load_config(top);
+    require_file(dir, "stage3/config.json", "stage 3 has not been trained: flowcomotion train --stage 3");
+    const train::TrainConfig cfg = train::load_config(s3 / "config.json");
+    const auto kind = model_detail::representation_kind<R>();
+    if (recorded.representation != kind)
+      throw std::invalid_argument("model directory '" + dir.string() + "': config.json records representation '" +
+                                  train::to_string(recorded.representation) + "', this model type is '" +
+                                  train::to_string(kind) + "'");
+    if (train::to_json(recorded)["model"] != train::to_json(cfg)["model"] || cfg.representation != kind)
+      throw FormatError("model directory '" + dir.string() + "': stage3/config.json records another representation "
+                        "model than config.json (stage 3 was trained on a different run)");
+    if (recorded.data.feat_bias != cfg.data.feat_bias)
+      throw FormatError("model directory '" + dir.string() + "': stage3/config.json has data.feat_bias " +
+                        std::to_string(cfg.data.feat_bias) + ", config.json " + std::to_string(recorded.data.feat_bias) +
+                        " (stage 3's latents came from differently normalised features)");
+    if (cfg.flow.block != model_detail::block_kind<Block>())
+      throw std::invalid_argument("model directory '" + dir.string() + "': stage3/config.json records flow.block '" +
+                                  train::to_string(cfg.flow.block) + "', this model type is '" +
+                                  train::to_string(model_detail::block_kind<Block>()) + "'");
+
+    const int ae_stage = fs::is_regular_file(dir / "stage2" / "model.safetensors", ec) ? 2 : 1;
+    const fs::path ae_file = dir / ("stage" + std::to_string(ae_stage)) / "model.safetensors";
+    require_file(dir, "stage" + std::to_string(ae_stage) + "/model.safetensors",
+                 "neither stage2/ nor stage1/ holds a trained representation");
+    require_file(dir, "Mean.npy");
+    require_file(dir, "Std.npy");
+    require_file(dir, "stage3/vocabulary.json");
+    require_file(dir, "stage3/model.safetensors", "stage 3 has not been trained: flowcomotion train --stage 3");
+
+    Model m;
+    m.dir_ = dir;
+    m.cfg_ = cfg;
+    m.ae_file_ = ae_file;
+    m.ae_stage_ = ae_stage;
+    m.norm_ = std::make_unique<motion::Normalizer>(
+        motion::Normalizer::load(dir / "Mean.npy", dir / "Std.npy").with_feature_bias(recorded.data.feat_bias));
+    m.ae_ = std::make_unique<train::Autoencoder<R>>(cfg.model);
+    load_module<Scalar>(ae_file, *m.ae_);
+    m.head_ = std::make_unique<Head>(text::Vocabulary::load(s3 / "vocabulary.json"), cfg.flow, cfg.model.z_dim());
+    const auto meta = load_module<Scalar>(s3 / "model.safetensors", *m.head_);
+    const auto block = meta.find("block");
+    if (block != meta.end() && block->second != train::to_string(cfg.flow.block))
+      throw FormatError("checkpoint '" + (s3 / "model.safetensors").string() + "': metadata block '" + block->second +
+                        "' differs from stage3/config.json's flow.block '" + train::to_string(cfg.flow.block) + "'");
+    // The CLI's stage 3 trains flow matching and records no objective; a head trained otherwise must say so.
+    const auto obj = meta.find("objective");
+    const std::string objective = obj == meta.end() ? "flow_matching" : obj->second;
+    if (objective != Traits::objective)
+      throw std::invalid_argument("model directory '" + dir.string() + "': stage3/model.safetensors was trained with " +
+                                  objective + ", this model type samples with " + Traits::name() +
+                                  " (its metadata \"objective\" must be \"" + Traits::objective + "\")");
+    return m;
+  }
+
+  // The motion lengths this model can generate, in frames: [4, 4 * min(model.max_latent_len, flow.max_len)].
+  Index min_frames() const { return kVaeMinFrames; }
+  Index max_frames() const { return kVaeDownsample * std::min(cfg_.model.max_latent_len, cfg_.flow.max_len); }
+
+  Generated generate(const std::string& text, Index frames, std::uint64_t seed, const Options& opt = {}) const {
+    return std::move(generate_batch({Request{text, frames, seed}}, opt).front());
+  }
+
+  // All requests as one padded batch (text, sampling and decoding each run once for the whole batch).
+  std::vector<Generated> generate_batch(const std::vector<Request>& requests, const Options& opt = {}) const {
+    if (requests.empty()) throw std::invalid_argument("Model::generate_batch: no requests");
+    for (const Request& r : requests) check_request(r);
+    const int steps = opt.steps == 0 ? static_cast<int>(cfg_.flow.sample_steps) : opt.steps;
+    if (steps < 1) throw std::invalid_argument("Model::generate: steps must be >= 1 (0 = the run's " +
+                                               std::to_string(cfg_.flow.sample_steps) + "), got " + std::to_string(opt.steps));
+    const double scale = opt.cfg_scale.value_or(cfg_.flow.cfg_scale);
+    if (!(std::isfinite(scale) && scale >= 0))
+      throw std::invalid_argument("Model::generate: cfg_scale must be finite and >= 0, got " + std::to_string(scale));
+    Generator gen = Traits::make(cfg_.flow, steps, scale);
+
+    const Index B = static_cast<Index>(requests.size());
+    std::vector<std::string> captions;
+    std::vector<Index> lengths;
+    for (const Request& r : requests) {
+      captions.push_back(r.text);
+      lengths.push_back(r.frames);
+    }
+    GenerationTimes times;
+    auto t0 = std::chrono::steady_clock::now();
+    const text::TextFeatures<Scalar> txt = head_->text_encoder().encode(captions);
+    times.text = model_detail::seconds_since(t0);
+
+    t0 = std::chrono::steady_clock::now();
+    const Padding frames(*std::max_element(lengths.begin(), lengths.end()), lengths);
+    const Padding lat = vae_latent_padding(frames);
+    const Index D = head_->latent_dim();
+    Matrix<Scalar> z = Matrix<Scalar>::Zero(lat.rows(), D);
+    for (Index b = 0; b < B; ++b) {
+      Rng rng(requests[static_cast<size_t>(b)].seed);
+      for (Index r = b * lat.time; r < b * lat.time + lat.length(b); ++r)
+        for (Index d = 0; d < D; ++d) z(r, d) = static_cast<Scalar>(rng.normal());
+    }
+    Rng step_noise(model_detail::mix_seeds(requests));
+    const auto on_step = [&](const SampleStep<Scalar>& s) {
+      if (opt.progress) opt.progress(s.step, s.steps);
+    };
+    z = gen.sample_from(head_->network(), txt.features, txt.pad, lat, std::move(z), &step_noise, on_step);
+    times.sampling = model_detail::seconds_since(t0);
+
+    t0 = std::chrono::steady_clock::now();
+    const Matrix<Scalar> y = ae_->decode(head_->denormalize_latent(z, lat), frames);
+    std::vector<Generated> out(static_cast<size_t>(B));
+    for (Index b = 0; b < B; ++b) {
+      Generated& g = out[static_cast<size_t>(b)];
+      const Request& r = requests[static_cast<size_t>(b)];
+      g.caption = r.text;
+      g.frames = r.frames;
+      g.seed = r.seed;
+      g.features = y.middleRows(b * frames.time, r.frames).template cast<double>();
+      norm_->denormalize(g.features);
+      g.joints = motion::recover_from_ric(g.features);
+    }
+    times.decoding = model_detail::seconds_since(t0);
+    for (Generated& g : out) g.seconds = times;
+    return out;
+  }
+
+  // Threads each velocity evaluation is split between (the flow network's runtime setting; 1 by default).
+  // Results are bit-identical for a given thread count.
+  void set_threads(int threads) { head_->network().set_threads(threads); }
+  int threads() const { return head_->network().threads(); }
+
+  // ---- the stages, for research ---------------------------------------------------------------------
+  const train::TrainConfig& config() const { return cfg_; }  // stage 3's (its "flow" section is the head's)
+  const std::filesystem::path& directory() const { return dir_; }
+  const std::filesystem::path& autoencoder_file() const { return ae_file_; }
+  int autoencoder_stage() const { return ae_stage_; }  // 2, or 1 when the run has no stage 2
+  const train::Autoencoder<R>& autoencoder() const { return *ae_; }
+  train::Autoencoder<R>& autoencoder() { return *ae_; }
+  R& representation() { return ae_->representation(); }
+  const Head& head() const { return *head_; }
+  Head& head() { return *head_; }
+  const motion::Normalizer& normalizer() const { return *norm_; }  // the feature bias applied
+  static std::string generator_name() { return Traits::name(); }
+
+ private:
+  Model() = default;
+
+  void check_request(const Request& r) const {
+    if (r.text.empty()) throw std::invalid_argument("text is empty (expected a caption such as \"a person walks forward\")");
+    if (text::tokenize_caption(r.text).empty())
+      throw std::invalid_argument("text '" + r.text + "' has no word (expected a caption such as \"a person walks forward\")");
+    if (r.frames < min_frames() || r.frames > max_frames())
+      throw std::invalid_argument("frames = " + std::to_string(r.frames) + " is outside the model's range [" +
+                                  std::to_string(min_frames()) + ", " + std::to_string(max_frames()) + "] (" +
+                                  seconds(min_frames()) + " to " + seconds(max_frames()) + " s at 20 fps)");
+  }
+  static std::string seconds(Index frames) {
+    std::string s = std::to_string(static_cast<double>(frames) / motion::kFps);
+    s.erase(s.find_last_not_of('0') + 1);
+    if (!s.empty() && s.back() == '.') s.pop_back();
+    return s;
+  }
+
+  std::filesystem::path dir_, ae_file_;
+  int ae_stage_ = 0;
+  train::TrainConfig cfg_;
+  std::unique_ptr<motion::Normalizer> norm_;
+  std::unique_ptr<train::Autoencoder<R>> ae_;
+  std::unique_ptr<Head> head_;
+};
+
+// ---- the variants, by name ---------------------------------------------------------------------------------
+using PaperOrbit = Model<HybridRepr<float>, OrbitBlock<float>, FlowMatching<Euler<float>>>;  // the paper's sampler
+using PaperNova = Model<HybridRepr<float>, NovaBlock<float>, FlowMatching<Euler<float>>>;
+using LatentOnlyOrbit = Model<LatentOnlyRepr<float>, OrbitBlock<float>, FlowMatching<Euler<float>>>;  // Table 3
+using TokenOnlyOrbit = Model<TokenOnlyRepr<float>, OrbitBlock<float>, FlowMatching<Euler<float>>>;    // Table 3
+using OrbitHeun = Model<HybridRepr<float>, OrbitBlock<float>, FlowMatching<Heun<float>>>;
+using OrbitMidpoint = Model<HybridRepr<float>, OrbitBlock<float>, FlowMatching<Midpoint<float>>>;
+using OrbitRK4 = Model<HybridRepr<float>, OrbitBlock<float>, FlowMatching<RK4<float>>>;
+// Table 4's baseline: needs a head trained with Diffusion::training_pair, whose stage3/model.safetensors
+// metadata says "objective": "diffusion". The CLI's stage 3 trains flow matching only, so no CLI run loads.
+using DiffusionOrbit = Model<HybridRepr<float>, OrbitBlock<float>, Diffusion<float>>;
+
+// ---- runtime choice ----------------------------------------------------------------------------------------
+// The model type picked from the run directory (representation, block) and a solver name, behind one
+// interface: what a command-line tool needs. Flow matching only (the objective the CLI trains).
+class AnyModel {
+ public:
+  using Request = GenerateRequest;
+  using Options = GenerateOptions;
+
+  static const std::vector<std::string>& solvers() {
+    static const std::vector<std::string> s = {"euler", "heun", "midpoint", "rk4"};
+    return s;
+  }
+
+  // solver: "euler" | "heun" | "midpoint" | "rk4", or "" for the run's flow.solver.
+  static AnyModel load(const std::filesystem::path& dir, const std::string& solver = "") {
+    if (!solver.empty() && std::find(solvers().begin(), solvers().end(), solver) == solvers().end())
+      throw std::invalid_argument("solver '" + solver + "' (expected euler, heun, midpoint or rk4)");
+    std::error_code ec;
+    if (!std::filesystem::is_directory(dir, ec))
+      throw IoError("model directory '" + dir.string() + "': not a directory");
+    model_detail::require_file(dir, "config.json", "not a run directory written by flowcomotion train");
+    model_detail::require_file(dir, "stage3/config.json",
+                               "stage 3 has not been trained: flowcomotion train --stage 3");
+    const train::TrainConfig top = train::load_config(dir / "config.json");
+    const train::TrainConfig s3 = train::load_config(dir / "stage3" / "config.json");
+    const std::string name = solver.empty() ? s3.flow.solver : solver;
+    AnyModel out;
+    out.solver_ = name;
+    switch (top.representation) {
+      case train::RepresentationKind::Hybrid: out.impl_ = pick_block<HybridRepr<float>>(dir, s3, name); break;
+      case train::RepresentationKind::Latent: out.impl_ = pick_block<LatentOnlyRepr<float>>(dir, s3, name); break;
+      case train::RepresentationKind::Token: out.impl_ = pick_block<TokenOnlyRepr<float>>(dir, s3, name); break;
+    }
+    return out;
+  }
+
+  Generated generate(const std::string& text, Index frames, std::uint64_t seed, const Options& opt = {}) const {
+    return impl_->generate_batch({Request{text, frames, seed}}, opt).front();
+  }
+  std::vector<Generated> generate_batch(const std::vector<Request>& requests, const Options& opt = {}) const {
+    return impl_->generate_batch(requests, opt);
+  }
+  Index min_frames() const { return impl_->min_frames(); }
+  Index max_frames() const { return impl_->max_frames(); }
+  const train::TrainConfig& config() const { return impl_->config(); }
+  const std::string& solver() const { return solver_; }
+  // "hybrid representation (stage 2), orbit block, flow matching, euler"
+  std::string description() const { return impl_->description(); }
+  void set_threads(int threads) { impl_->set_threads(threads); }
+
+ private:
+  struct Concept {
+    virtual ~Concept() = default;
+    virtual std::vector<Generated> generate_batch(const std::vector<Request>&, const Options&) const = 0;
+    virtual Index min_frames() const = 0;
+    virtual Index max_frames() const = 0;
+    virtual const train::TrainConfig& config() const = 0;
+    virtual std::string description() const = 0;
+    virtual void set_threads(int) = 0;
+  };
+  template <class M>
+  struct Impl final : Concept {
+    explicit Impl(M m) : model(std::move(m)) {}
+    std::vector<Generated> generate_batch(const std::vector<Request>& r, const Options& o) const override {
+      return model.generate_batch(r, o);
+    }
+    Index min_frames() const override { return model.min_frames(); }
+    Index max_frames() const override { return model.max_frames(); }
+    const train::TrainConfig& config() const override { return model.config(); }
+    std::string description() const override {
+      return train::to_string(model.config().representation) + " representation (stage " +
+             std::to_string(model.autoencoder_stage()) + "), " + train::to_string(model.config().flow.block) +
+             " block, " + M::generator_name();
+    }
+    void set_threads(int t) override { model.set_threads(t); }
+    M model;
+  };
+
+  template <class R, class Block>
+  static std::unique_ptr<Concept> pick_solver(const std::filesystem::path& dir, const std::string& solver) {
+    if (solver == "heun") return std::make_unique<Impl<Model<R, Block, FlowMatching<Heun<float>>>>>(
+        Model<R, Block, FlowMatching<Heun<float>>>::load(dir));
+    if (solver == "midpoint") return std::make_unique<Impl<Model<R, Block, FlowMatching<Midpoint<float>>>>>(
+        Model<R, Block, FlowMatching<Midpoint<float>>>::load(dir));
+    if (solver == "rk4") return std::make_unique<Impl<Model<R, Block, FlowMatching<RK4<float>>>>>(
+        Model<R, Block, FlowMatching<RK4<float>>>::load(dir));
+    return std::make_unique<Impl<Model<R, Block, FlowMatching<Euler<float>>>>>(
+        Model<R, Block, FlowMatching<Euler<float>>>::load(dir));
+  }
+  template <class R>
+  static std::unique_ptr<Concept> pick_block(const std::filesystem::path& dir, const train::TrainConfig& s3,
+                                             const std::string& solver) {
+    if (s3.flow.block == train::FlowBlockKind::Nova) return pick_solver<R, NovaBlock<float>>(dir, solver);
+    return pick_solver<R, OrbitBlock<float>>(dir, solver);
+  }
+
+  std::string solver_;
+  std::unique_ptr<Concept> impl_;
+};
+
+}  // namespace fcm

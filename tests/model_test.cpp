@@ -1,0 +1,461 @@
+// fcm::Model / fcm::AnyModel on a tiny run directory built here without the CLI (randomly initialised
+// stages written with the library's own savers), and the kinematic prompt checks on real Bandai-Namco clips.
+#include <catch2/catch.hpp>
+
+#include "fcm/eval/prompts.hpp"
+#include "fcm/io/npy.hpp"
+#include "fcm/model.hpp"
+#include "fcm/train/trainer.hpp"
+#include "support/paths.hpp"
+#include "support/temp_dir.hpp"
+
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+namespace fs = std::filesystem;
+using namespace fcm;
+using namespace fcm::train;
+
+namespace {
+
+TrainConfig tiny_config() {
+  TrainConfig c;
+  c.seed = 5;
+  c.model.d_model = 16;
+  c.model.layers = 1;
+  c.model.heads = 2;
+  c.model.mlp_hidden = 32;
+  c.model.max_latent_len = 32;
+  c.model.token_dim = 8;
+  c.model.latent_dim = 8;
+  c.model.codebook_size = 32;
+  c.model.scales = {4, 2, 1};
+  c.flow.d_model = 32;
+  c.flow.depth = 2;
+  c.flow.heads = 4;
+  c.flow.mlp_ratio = 2;
+  c.flow.max_len = 24;  // with max_latent_len 32: at most 4 * 24 = 96 frames
+  c.flow.text.dim = 16;
+  c.flow.text.layers = 1;
+  c.flow.text.heads = 2;
+  c.flow.sample_steps = 6;
+  return c;
+}
+
+const std::vector<std::string> kCaptions = {"a person walks forward, then turns left", "a person waves their right hand",
+                                            "someone walks backward", "a person waves both hands"};
+
+// A complete run directory: config.json, Mean/Std, stage1 (and optionally stage2) autoencoder, stage3 head.
+// The head's weights are perturbed away from their zero-initialised final layer so that text and time
+// change the velocity (a freshly initialised head outputs v = 0 and every prompt would give z(1) = z(0)).
+template <class R = HybridRepr<float>, class Block = OrbitBlock<float>>
+void write_run(const fs::path& dir, const TrainConfig& cfg, bool stage2 = false,
+               const std::map<std::string, std::string>& extra_meta = {}) {
+  fs::create_directories(dir / "stage1");
+  fs::create_directories(dir / "stage3");
+  write_file_atomically(dir / "config.json", to_json(cfg).dump(2) + "\n");
+  write_file_atomically(dir / "stage3" / "config.json", to_json(cfg).dump(2) + "\n");
+  const fs::path h = fcm::test::data_dir() / "humanml3d";
+  const motion::Normalizer n = motion::Normalizer::load(h / "Mean.npy", h / "Std.npy");
+  save_npy(dir / "Mean.npy", n.mean().cast<float>().eval(), {motion::kFeatureDim});
+  save_npy(dir / "Std.npy", n.stddev().cast<float>().eval(), {motion::kFeatureDim});
+  Autoencoder<R> ae(cfg.model);
+  initialize<float>(ae, 11);
+  save_module<float>(dir / "stage1" / "model.safetensors", ae);
+  if (stage2) {
+    fs::create_directories(dir / "stage2");
+    initialize<float>(ae, 12);
+    save_module<float>(dir / "stage2" / "model.safetensors", ae);
+  }
+  const text::Vocabulary vocab = build_vocabulary(kCaptions, cfg.flow);
+  FlowHead<Block> head(vocab, cfg.flow, cfg.model.z_dim());
+  initialize<float>(head, 3);
+  Rng rng(99);
+  for_each_parameter<float>(head, [&](const std::string&, Parameter<float>& p) {
+    if (!p.trainable) return;
+    for (Index i = 0; i < p.value.size(); ++i) p.value.data()[i] += static_cast<float>(0.1 * rng.normal());
+  });
+  RowVector<double> mean(cfg.model.z_dim()), sd(cfg.model.z_dim());
+  for (Index d = 0; d < mean.size(); ++d) {
+    mean(d) = 0.05 * static_cast<double>(d % 3);
+    sd(d) = 0.5 + 0.1 * static_cast<double>(d % 4);
+  }
+  head.set_latent_statistics(mean, sd);
+  vocab.save(dir / "stage3" / "vocabulary.json");
+  ModuleSaveOptions mo;
+  mo.metadata = {{"step", "1"}, {"stage", "3"}, {"block", to_string(cfg.flow.block)}};
+  for (const auto& [k, v] : extra_meta) mo.metadata[k] = v;
+  save_module<float>(dir / "stage3" / "model.safetensors", head, mo);
+}
+
+struct Run {
+  fcm::test::TempDir tmp{"fcm-model"};
+  fs::path dir = tmp / "run";
+  Run() { write_run(dir, tiny_config()); }
+};
+
+const Run& shared_run() {
+  static const Run r;
+  return r;
+}
+
+bool all_finite(const Matrix<double>& m) { return m.allFinite(); }
+
+std::string message_of(const std::function<void()>& f) {
+  try {
+    f();
+  } catch (const std::exception& e) {
+    return e.what();
+  }
+  return "(no exception)";
+}
+
+}  // namespace
+
+TEST_CASE("Model loads a run directory and generates motions of the asked length", "[model]") {
+  const PaperOrbit m = PaperOrbit::load(shared_run().dir);
+  CHECK(m.min_frames() == 4);
+  CHECK(m.max_frames() == 96);
+  CHECK(m.autoencoder_stage() == 1);
+  CHECK(m.config().flow.sample_steps == 6);
+  CHECK(m.normalizer().stddev()(0) < motion::Normalizer::load(shared_run().dir / "Mean.npy", shared_run().dir / "Std.npy").stddev()(0));
+  for (Index T : {Index(4), Index(7), Index(37), Index(96)}) {
+    const Generated g = m.generate("a person walks forward, then turns left", T, 1);
+    REQUIRE(g.features.rows() == T);
+    REQUIRE(g.features.cols() == 263);
+    REQUIRE(g.joints.rows() == T);
+    REQUIRE(g.joints.cols() == 66);
+    CHECK(all_finite(g.features));
+    CHECK(all_finite(g.joints));
+    CHECK(g.caption == "a person walks forward, then turns left");
+    CHECK(g.seconds.text >= 0);
+    CHECK(g.seconds.sampling > 0);
+    CHECK(g.seconds.decoding > 0);
+    // The joints are the features' recovery (one joint frame per feature frame, facing +Z at frame 0).
+    CHECK((g.joints - motion::recover_from_ric(g.features)).cwiseAbs().maxCoeff() == 0.0);
+  }
+}
+
+TEST_CASE("Model generation is deterministic in the seed and depends on seed and text", "[model]") {
+  const PaperOrbit m = PaperOrbit::load(shared_run().dir);
+  const Generated a = m.generate("a person waves their right hand", 40, 7);
+  const Generated b = m.generate("a person waves their right hand", 40, 7);
+  const Generated c = m.generate("a person waves their right hand", 40, 8);
+  const Generated d = m.generate("someone walks backward", 40, 7);
+  CHECK(a.features == b.features);
+  CHECK(a.joints == b.joints);
+  CHECK((a.features - c.features).cwiseAbs().maxCoeff() > 1e-3);
+  CHECK((a.features - d.features).cwiseAbs().maxCoeff() > 1e-4);
+  // Options: more steps, another guidance scale and the progress callback.
+  std::vector<std::pair<int, int>> calls;
+  GenerateOptions o;
+  o.steps = 3;
+  o.cfg_scale = 1.0;
+  o.progress = [&](int done, int total) { calls.emplace_back(done, total); };
+  const Generated e = m.generate("a person waves their right hand", 40, 7, o);
+  REQUIRE(calls.size() == 3);
+  CHECK(calls.front() == std::make_pair(1, 3));
+  CHECK(calls.back() == std::make_pair(3, 3));
+  CHECK((a.features - e.features).cwiseAbs().maxCoeff() > 1e-4);
+}
+
+TEST_CASE("Model batch generation matches one-by-one generation with the same seeds", "[model]") {
+  const PaperOrbit m = PaperOrbit::load(shared_run().dir);
+  const std::vector<GenerateRequest> req = {{"a person walks forward, then turns left", 40, 3},
+                                            {"a person waves both hands", 17, 4},
+                                            {"someone walks backward", 64, 3}};
+  const std::vector<Generated> batch = m.generate_batch(req);
+  REQUIRE(batch.size() == 3);
+  for (size_t i = 0; i < req.size(); ++i) {
+    const Generated one = m.generate(req[i].text, req[i].frames, req[i].seed);
+    REQUIRE(batch[i].features.rows() == req[i].frames);
+    CHECK(batch[i].seed == req[i].seed);
+    const double scale = one.features.cwiseAbs().maxCoeff();
+    CHECK((batch[i].features - one.features).cwiseAbs().maxCoeff() <= 1e-4 * scale);
+    CHECK((batch[i].joints - one.joints).cwiseAbs().maxCoeff() <= 1e-4 * std::max(1.0, one.joints.cwiseAbs().maxCoeff()));
+  }
+  // The same seed with different texts still gives different motions in one batch.
+  CHECK((batch[0].features.topRows(17) - batch[2].features.topRows(17)).cwiseAbs().maxCoeff() > 1e-4);
+}
+
+TEST_CASE("Model rejects empty text and lengths outside its range, naming value and range", "[model]") {
+  const PaperOrbit m = PaperOrbit::load(shared_run().dir);
+  CHECK_THROWS_AS(m.generate("", 40, 0), std::invalid_argument);
+  CHECK_THAT(message_of([&] { m.generate("", 40, 0); }), Catch::Contains("text is empty"));
+  CHECK_THAT(message_of([&] { m.generate("!!", 40, 0); }), Catch::Contains("has no word"));
+  CHECK_THROWS_AS(m.generate("a person walks", 3, 0), std::invalid_argument);
+  CHECK_THAT(message_of([&] { m.generate("a person walks", 3, 0); }), Catch::Contains("frames = 3") && Catch::Contains("[4, 96]"));
+  CHECK_THAT(message_of([&] { m.generate("a person walks", 97, 0); }), Catch::Contains("frames = 97") && Catch::Contains("[4, 96]"));
+  CHECK_THROWS_AS(m.generate_batch({}), std::invalid_argument);
+  GenerateOptions o;
+  o.steps = -2;
+  CHECK_THAT(message_of([&] { m.generate("a person walks", 40, 0, o); }), Catch::Contains("steps"));
+  o.steps = 0;
+  o.cfg_scale = -1.0;
+  CHECK_THAT(message_of([&] { m.generate("a person walks", 40, 0, o); }), Catch::Contains("cfg_scale"));
+  // An unseen word is <unk>, not an error.
+  CHECK(m.generate("a person moonwalks", 20, 0).features.rows() == 20);
+}
+
+TEST_CASE("Model load reports a missing or corrupt run directory by the file at fault", "[model]") {
+  fcm::test::TempDir tmp("fcm-model-bad");
+  CHECK_THROWS_AS(PaperOrbit::load(tmp / "nothing"), IoError);
+  CHECK_THAT(message_of([&] { PaperOrbit::load(tmp / "nothing"); }), Catch::Contains("not a directory"));
+  CHECK_THAT(message_of([&] { PaperOrbit::load(tmp.path); }), Catch::Contains("no config.json"));
+
+  const TrainConfig cfg = tiny_config();
+  const auto fresh = [&](const std::string& name) {
+    const fs::path d = tmp / name;
+    write_run(d, cfg);
+    return d;
+  };
+  fs::path d = fresh("no-stage3-model");
+  fs::remove(d / "stage3" / "model.safetensors");
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }), Catch::Contains("no stage3/model.safetensors"));
+  d = fresh("no-stage3");
+  fs::remove_all(d / "stage3");
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }), Catch::Contains("no stage3/config.json"));
+  d = fresh("no-mean");
+  fs::remove(d / "Mean.npy");
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }), Catch::Contains("no Mean.npy"));
+  d = fresh("no-stage1");
+  fs::remove_all(d / "stage1");
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }), Catch::Contains("no stage1/model.safetensors"));
+  d = fresh("bad-vocab");
+  write_file_atomically(d / "stage3" / "vocabulary.json", "{not json");
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }), Catch::Contains("vocabulary.json"));
+  d = fresh("bad-config");
+  write_file_atomically(d / "config.json", "{\"model\": {\"d_modle\": 3}}");
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }), Catch::Contains("config.json") && Catch::Contains("d_modle"));
+  d = fresh("truncated-head");
+  {
+    const std::string bytes = read_file_bytes(d / "stage3" / "model.safetensors");
+    write_file_atomically(d / "stage3" / "model.safetensors", bytes.substr(0, bytes.size() / 2));
+  }
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }), Catch::Contains("stage3/model.safetensors"));
+  d = fresh("other-model");
+  {
+    TrainConfig other = cfg;
+    other.model.latent_dim = 16;
+    write_file_atomically(d / "stage3" / "config.json", to_json(other).dump(2));
+  }
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }), Catch::Contains("stage3/config.json"));
+
+  // The wrong type for the directory: representation, block, objective.
+  const fs::path ok = shared_run().dir;
+  CHECK_THROWS_AS(LatentOnlyOrbit::load(ok), std::invalid_argument);
+  CHECK_THAT(message_of([&] { LatentOnlyOrbit::load(ok); }), Catch::Contains("'hybrid'") && Catch::Contains("'latent'"));
+  CHECK_THAT(message_of([&] { PaperNova::load(ok); }), Catch::Contains("'orbit'") && Catch::Contains("'nova'"));
+  CHECK_THAT(message_of([&] { DiffusionOrbit::load(ok); }), Catch::Contains("objective"));
+}
+
+TEST_CASE("Model prefers stage 2 and loads Nova, token-only and diffusion runs through their types", "[model]") {
+  fcm::test::TempDir tmp("fcm-model-variants");
+  TrainConfig cfg = tiny_config();
+  write_run(tmp / "s2", cfg, true);
+  const PaperOrbit s2 = PaperOrbit::load(tmp / "s2");
+  CHECK(s2.autoencoder_stage() == 2);
+  CHECK(s2.autoencoder_file().filename() == "model.safetensors");
+  CHECK(s2.autoencoder_file().parent_path().filename() == "stage2");
+
+  cfg.flow.block = FlowBlockKind::Nova;
+  write_run<HybridRepr<float>, NovaBlock<float>>(tmp / "nova", cfg);
+  CHECK(PaperNova::load(tmp / "nova").generate("a person walks", 12, 1).joints.rows() == 12);
+
+  TrainConfig tok = tiny_config();
+  tok.representation = RepresentationKind::Token;
+  write_run<TokenOnlyRepr<float>>(tmp / "token", tok);
+  CHECK(TokenOnlyOrbit::load(tmp / "token").generate("a person walks", 12, 1).joints.allFinite());
+
+  write_run(tmp / "diffusion", tiny_config(), false, {{"objective", "diffusion"}});
+  const DiffusionOrbit dm = DiffusionOrbit::load(tmp / "diffusion");
+  const Generated g1 = dm.generate("a person walks", 16, 2), g2 = dm.generate("a person walks", 16, 2);
+  CHECK(g1.features.allFinite());
+  CHECK(g1.features == g2.features);
+  CHECK_THROWS_AS(PaperOrbit::load(tmp / "diffusion"), std::invalid_argument);
+}
+
+TEST_CASE("AnyModel picks the type from the run and the solver name", "[model]") {
+  const fs::path dir = shared_run().dir;
+  const AnyModel any = AnyModel::load(dir);
+  CHECK(any.solver() == "euler");
+  CHECK_THAT(any.description(), Catch::Contains("hybrid") && Catch::Contains("orbit") && Catch::Contains("euler"));
+  const PaperOrbit typed = PaperOrbit::load(dir);
+  CHECK(any.generate("a person waves both hands", 30, 5).features == typed.generate("a person waves both hands", 30, 5).features);
+  const AnyModel rk4 = AnyModel::load(dir, "rk4");
+  const OrbitRK4 typed_rk4 = OrbitRK4::load(dir);
+  CHECK(rk4.generate("a person waves both hands", 30, 5).features == typed_rk4.generate("a person waves both hands", 30, 5).features);
+  CHECK((rk4.generate("a person waves both hands", 30, 5).features - typed.generate("a person waves both hands", 30, 5).features)
+            .cwiseAbs()
+            .maxCoeff() > 1e-6);
+  CHECK(AnyModel::load(dir, "heun").max_frames() == 96);
+  CHECK_THAT(message_of([&] { AnyModel::load(dir, "leapfrog"); }), Catch::Contains("solver 'leapfrog'"));
+  CHECK_THROWS_AS(AnyModel::load(dir / "missing"), IoError);
+}
+
+TEST_CASE("Model thread count changes nothing but speed", "[model]") {
+  PaperOrbit m = PaperOrbit::load(shared_run().dir);
+  const Generated one = m.generate("a person walks forward, then turns left", 60, 9);
+  m.set_threads(2);
+  CHECK(m.threads() == 2);
+  const Generated a = m.generate("a person walks forward, then turns left", 60, 9);
+  const Generated b = m.generate("a person walks forward, then turns left", 60, 9);
+  CHECK(a.features == b.features);
+  CHECK((a.features - one.features).cwiseAbs().maxCoeff() <= 1e-4 * one.features.cwiseAbs().maxCoeff());
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Kinematic prompt checks on real clips.
+
+namespace {
+
+struct Clip {
+  std::string name;
+  Matrix<double> joints;
+};
+
+// Joints exactly as a generated motion arrives: BVH -> features (the training pipeline) -> recover_from_ric.
+Clip load_clip(int dataset, const std::string& name) {
+  const fs::path p = fcm::test::data_dir() / "bandai" / ("dataset-" + std::to_string(dataset)) / "data" / (name + ".bvh");
+  return {name, motion::recover_from_ric(bandai_clip_features(p).cast<double>().eval())};
+}
+
+const std::vector<std::string> kStyles2 = {"active", "elderly", "exhausted", "feminine", "masculine", "normal", "youthful"};
+
+// Takes whose motion goes the other way from their label, by their root paths (the clip walks +Z, then
+// towards -X, i.e. to the character's right, in "walk-turn-left_masculine_006"); right_masculine_006 turns
+// 260 deg to the LEFT, ending where a 100 deg right turn would. Not counted; asserted below as what they are.
+const std::map<std::string, std::string> kMislabelled = {{"dataset-2_walk-turn-left_masculine_006", "right"},
+                                                         {"dataset-2_walk-turn-left_masculine_007", "right"},
+                                                         {"dataset-2_walk-turn-right_masculine_006", "left"},
+                                                         {"dataset-2_walk-turn-right_masculine_007", "left"}};
+
+// joints with x -> -x and every left joint swapped with its right twin: the mirror image of the motion.
+Matrix<double> mirrored(const Matrix<double>& j) {
+  static const int twin[22] = {0, 2, 1, 3, 5, 4, 6, 8, 7, 9, 11, 10, 12, 14, 13, 15, 17, 16, 19, 18, 21, 20};
+  Matrix<double> out(j.rows(), j.cols());
+  for (int k = 0; k < 22; ++k) {
+    out.col(3 * k) = -j.col(3 * twin[k]);
+    out.col(3 * k + 1) = j.col(3 * twin[k] + 1);
+    out.col(3 * k + 2) = j.col(3 * twin[k] + 2);
+  }
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("turn check classifies every real Bandai walk-turn clip by its side", "[eval][prompts]") {
+  using eval::classify_turn;
+  int checked = 0;
+  for (const std::string side : {"left", "right"})
+    for (const std::string& style : kStyles2)
+      for (int take = 1; take <= 8; ++take) {
+        const std::string name = "dataset-2_walk-turn-" + side + "_" + style + "_00" + std::to_string(take);
+        const Clip c = load_clip(2, name);
+        const eval::Classification r = classify_turn(c.joints);
+        const auto wrong = kMislabelled.find(name);
+        INFO(name << ": dominant yaw change " << r.value << " rad");
+        if (wrong != kMislabelled.end()) {
+          CHECK(r.label == wrong->second);
+          continue;
+        }
+        CHECK(r.label == side);
+        CHECK(std::abs(r.value) > 1.4);  // ~80 deg or more: far from the 45 deg threshold
+        // Mirroring the motion mirrors the turn.
+        CHECK(classify_turn(mirrored(c.joints)).label == (side == "left" ? "right" : "left"));
+        ++checked;
+      }
+  CHECK(checked == 108);
+  // Straight walks do not turn.
+  for (const std::string& style : kStyles2) {
+    const Clip c = load_clip(2, "dataset-2_walk_" + style + "_001");
+    INFO(c.name);
+    CHECK(classify_turn(c.joints).label == "none");
+  }
+}
+
+TEST_CASE("hand check tells left, right and both-hand waves and raises apart on real clips", "[eval][prompts]") {
+  using eval::classify_hand;
+  for (const std::string motion : {"wave", "raise-up"})
+    for (const std::string side : {"left", "right", "both"})
+      for (const std::string& style : kStyles2)
+        for (int take : {1, 5}) {
+          const std::string name = "dataset-2_" + motion + "-" + side + (side == "both" ? "-hands" : "-hand") + "_" + style +
+                                   "_00" + std::to_string(take);
+          const Clip c = load_clip(2, name);
+          const eval::WristTravel w = eval::wrist_travel(c.joints);
+          INFO(name << ": wrist travel left " << w.left << " m, right " << w.right << " m");
+          CHECK(classify_hand(c.joints).label == side);
+          const std::string mirror = side == "both" ? "both" : side == "left" ? "right" : "left";
+          CHECK(classify_hand(mirrored(c.joints)).label == mirror);
+        }
+}
+
+TEST_CASE("direction check tells real walks forward from walks backward", "[eval][prompts]") {
+  const std::vector<std::string> styles1 = {"active", "angry", "childish", "chimpira", "feminine", "giant",
+                                            "happy", "masculinity", "musical", "normal", "not-confident", "old",
+                                            "proud", "sad", "tired"};
+  int n = 0;
+  for (const std::string& style : styles1)
+    for (const std::string& what : {std::string("walk"), std::string("walk-back")}) {
+      const fs::path p = fcm::test::data_dir() / "bandai" / "dataset-1" / "data" / ("dataset-1_" + what + "_" + style + "_001.bvh");
+      if (!fs::exists(p)) continue;
+      const Clip c = load_clip(1, "dataset-1_" + what + "_" + style + "_001");
+      const eval::Classification r = eval::classify_direction(c.joints);
+      INFO(c.name << ": forward travel " << r.value << " m");
+      CHECK(r.label == (what == "walk" ? "forward" : "backward"));
+      CHECK(eval::classify_direction(mirrored(c.joints)).label == r.label);  // a mirror walks the same way
+      ++n;
+    }
+  CHECK(n >= 28);
+  // A standing wave goes nowhere.
+  CHECK(eval::classify_direction(load_clip(2, "dataset-2_wave-left-hand_normal_001").joints).label == "none");
+}
+
+TEST_CASE("prompt suite evaluation scores a generator per attribute", "[eval][prompts]") {
+  // A "generator" that returns a real clip of the prompt's class: 100% on every attribute.
+  const std::map<std::string, std::string> clip_of = {
+      {"turn:left", "dataset-2_walk-turn-left_normal_001"},       {"turn:right", "dataset-2_walk-turn-right_normal_001"},
+      {"hand:left", "dataset-2_wave-left-hand_normal_001"},       {"hand:right", "dataset-2_wave-right-hand_normal_001"},
+      {"hand:both", "dataset-2_wave-both-hands_normal_001"},      {"direction:forward", "dataset-1_walk_normal_001"},
+      {"direction:backward", "dataset-1_walk-back_normal_001"}};
+  std::map<std::string, Matrix<double>> cache;
+  const auto real = [&](const eval::PromptCase& c, const std::vector<std::uint64_t>& seeds) {
+    const std::string name = clip_of.at(eval::to_string(c.attribute) + ":" + c.expected);
+    if (!cache.count(name)) cache[name] = load_clip(name[8] == '1' ? 1 : 2, name).joints;
+    return std::vector<Matrix<double>>(seeds.size(), cache[name]);
+  };
+  eval::PromptEvalOptions opt;
+  opt.seeds = 2;
+  const eval::PromptSuite suite = eval::default_prompt_suite();
+  const eval::PromptReport rep = eval::evaluate_prompt_suite(real, suite, opt);
+  REQUIRE(rep.attributes.size() == 3);
+  CHECK(rep.total() == static_cast<Index>(2 * suite.size()));
+  for (const auto& a : rep.attributes) {
+    INFO(eval::to_string(a.attribute));
+    CHECK(a.accuracy() == 1.0);
+  }
+  // The same clips mirrored: every turn and one-hand case flips, "both" and directions stay.
+  const auto flipped = [&](const eval::PromptCase& c, const std::vector<std::uint64_t>& s) {
+    auto v = real(c, s);
+    for (auto& j : v) j = mirrored(j);
+    return v;
+  };
+  const eval::PromptReport m = eval::evaluate_prompt_suite(flipped, suite, opt);
+  CHECK(m.attributes[0].accuracy() == 0.0);             // turn
+  CHECK(m.attributes[1].accuracy() == Approx(2.0 / 6));  // hand: only "both"
+  CHECK(m.attributes[2].accuracy() == 1.0);             // direction
+
+  // A model runs through the same evaluator (a random one: only the bookkeeping is checked).
+  const PaperOrbit model = PaperOrbit::load(shared_run().dir);
+  eval::PromptSuite small = {{"a person walks forward, then turns left", eval::PromptAttribute::Turn, "left", 40},
+                             {"a person waves both hands", eval::PromptAttribute::Hand, "both", 40}};
+  const eval::PromptReport r = eval::evaluate_prompts(model, small, opt);
+  CHECK(r.total() == 4);
+  CHECK(r.outcomes[1].seed == 1);
+  CHECK_THROWS_AS(eval::evaluate_prompt_suite(real, {{"x", eval::PromptAttribute::Hand, "up", 40}}, opt), std::invalid_argument);
+}
