@@ -157,8 +157,8 @@ class FlowTrainer {
   FlowStepRecord train_step() {
     const auto t0 = std::chrono::steady_clock::now();
     const std::int64_t s = step_;
-    const auto [epoch, k] = locate(s);
-    const data::Batch batch = train_.make(plan_[k], epoch, k);
+    const auto [epoch, k, indices] = plan_.locate(s);
+    const data::Batch batch = train_.make(indices, epoch, k);
     Rng rng(data::seed_of(cfg_.seed, 0x666c6f77ULL, static_cast<std::uint64_t>(s)));
     const auto [z1, lat] = targets(batch);
 
@@ -255,23 +255,6 @@ class FlowTrainer {
   }
 
  private:
-  std::pair<std::uint64_t, size_t> locate(std::int64_t s) {
-    if (per_epoch_ == 0) {
-      plan_ = train_.plan(0);
-      plan_epoch_ = 0;
-      per_epoch_ = plan_.size();
-      if (per_epoch_ == 0) throw std::invalid_argument("FlowTrainer: the data gives no batch (too few clips for drop_last?)");
-    }
-    const auto epoch = static_cast<std::uint64_t>(s) / per_epoch_;
-    const size_t k = static_cast<size_t>(static_cast<std::uint64_t>(s) % per_epoch_);
-    if (epoch != plan_epoch_) {
-      plan_ = train_.plan(epoch);
-      plan_epoch_ = epoch;
-      if (plan_.size() != per_epoch_) throw std::logic_error("FlowTrainer: the number of batches changed between epochs");
-    }
-    return {epoch, k};
-  }
-
   void report(const FlowStepRecord& r) {
     const bool due = r.step % cfg_.log.every == 0 || r.step == cfg_.flow.optim.steps || !std::isnan(r.heldout);
     if (!due) return;
@@ -297,9 +280,7 @@ class FlowTrainer {
   WarmupCosineSchedule schedule_;
   AdamW<T> adamw_;
   std::int64_t step_ = 0;
-  std::vector<std::vector<size_t>> plan_;
-  std::uint64_t plan_epoch_ = 0;
-  size_t per_epoch_ = 0;
+  detail::EpochPlan<Source> plan_{train_, "FlowTrainer"};
   std::ostream* csv_ = nullptr;
   std::ostream* progress_ = nullptr;
   std::chrono::steady_clock::time_point run_start_ = std::chrono::steady_clock::now();

@@ -40,6 +40,7 @@
 #include <ostream>
 #include <sstream>
 #include <string>
+#include <tuple>
 #include <vector>
 
 namespace fcm::train {
@@ -138,6 +139,39 @@ LoadedAdamW<T> load_adamw(const std::filesystem::path& file, int stage) {
   return out;
 }
 
+// Step s -> (epoch, batch index) = divmod(s, batches per epoch) of a Batcher's seeded plan, keeping the
+// current epoch's plan; shared by the trainers of all stages so resume sees the same batches.
+template <class Source>
+class EpochPlan {
+ public:
+  EpochPlan(const data::Batcher<Source>& batcher, std::string who) : batcher_(batcher), who_(std::move(who)) {}
+
+  // The batch of step s: (epoch, k, the indices of batch k of that epoch's plan).
+  std::tuple<std::uint64_t, size_t, const std::vector<size_t>&> locate(std::int64_t s) {
+    if (per_epoch_ == 0) {
+      plan_ = batcher_.plan(0);
+      plan_epoch_ = 0;
+      per_epoch_ = plan_.size();
+      if (per_epoch_ == 0) throw std::invalid_argument(who_ + ": the data gives no batch (too few clips for drop_last?)");
+    }
+    const auto epoch = static_cast<std::uint64_t>(s) / per_epoch_;
+    const size_t k = static_cast<size_t>(static_cast<std::uint64_t>(s) % per_epoch_);
+    if (epoch != plan_epoch_) {
+      plan_ = batcher_.plan(epoch);
+      plan_epoch_ = epoch;
+      if (plan_.size() != per_epoch_) throw std::logic_error(who_ + ": the number of batches changed between epochs");
+    }
+    return {epoch, k, plan_[k]};
+  }
+
+ private:
+  const data::Batcher<Source>& batcher_;
+  std::string who_;
+  std::vector<std::vector<size_t>> plan_;
+  std::uint64_t plan_epoch_ = 0;
+  size_t per_epoch_ = 0;
+};
+
 }  // namespace detail
 
 // The parameters one optimiser step updates: the autoencoder's, and the distiller's under "distill." (its
@@ -200,8 +234,8 @@ class Trainer {
   StepRecord train_step() {
     const auto t0 = std::chrono::steady_clock::now();
     const std::int64_t s = step_;
-    const auto [epoch, k] = locate(s);
-    const data::Batch batch = batcher_.make(plan_[k], epoch, k);
+    const auto [epoch, k, indices] = plan_.locate(s);
+    const data::Batch batch = batcher_.make(indices, epoch, k);
     Rng rng(data::seed_of(cfg_.seed, 0x73746570ULL, static_cast<std::uint64_t>(stage_), static_cast<std::uint64_t>(s)));
     const Matrix<T> x = batch.motion.template cast<T>();
 
@@ -282,24 +316,6 @@ class Trainer {
 
  private:
 
-  // Step s -> (epoch, batch index), refreshing the cached plan when the epoch changes.
-  std::pair<std::uint64_t, size_t> locate(std::int64_t s) {
-    if (per_epoch_ == 0) {
-      plan_ = batcher_.plan(0);
-      plan_epoch_ = 0;
-      per_epoch_ = plan_.size();
-      if (per_epoch_ == 0) throw std::invalid_argument("Trainer: the data gives no batch (too few clips for drop_last?)");
-    }
-    const auto epoch = static_cast<std::uint64_t>(s) / per_epoch_;
-    const size_t k = static_cast<size_t>(static_cast<std::uint64_t>(s) % per_epoch_);
-    if (epoch != plan_epoch_) {
-      plan_ = batcher_.plan(epoch);
-      plan_epoch_ = epoch;
-      if (plan_.size() != per_epoch_) throw std::logic_error("Trainer: the number of batches changed between epochs");
-    }
-    return {epoch, k};
-  }
-
   void report(const StepRecord& r, double) {
     const bool due = r.step % cfg_.log.every == 0 || r.step == cfg_.optim.steps;
     if (!due) return;
@@ -325,9 +341,7 @@ class Trainer {
   AdamW<T> adamw_;
   std::unique_ptr<Distiller<T>> distill_;
   std::int64_t step_ = 0;
-  std::vector<std::vector<size_t>> plan_;
-  std::uint64_t plan_epoch_ = 0;
-  size_t per_epoch_ = 0;
+  detail::EpochPlan<Source> plan_{batcher_, "Trainer"};
   std::ostream* csv_ = nullptr;
   std::ostream* progress_ = nullptr;
   std::chrono::steady_clock::time_point run_start_ = std::chrono::steady_clock::now();
