@@ -4,7 +4,7 @@ include(Catch)
 # One test executable from a handful of translation units (each about one area), linked against Catch2's
 # prebuilt main: two cores build it, and adding a test file does not add a link step.
 file(GLOB FCM_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cpp)
-add_executable(fcm_tests ${FCM_TEST_SOURCES} odr_second_tu.cpp)
+add_executable(fcm_tests ${FCM_TEST_SOURCES} odr_second_tu.cpp support/allocation_counter.cpp)
 target_link_libraries(fcm_tests PRIVATE fcm::fcm fcm_build_flags Catch2::Catch2WithMain)
 # The tests are small and compile-bound: at -O1 each translation unit builds in about half the time of -O3,
 # and the suite still runs in seconds. Set FCM_TEST_OPT_FLAGS to "" to test at the build type's level.

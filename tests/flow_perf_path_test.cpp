@@ -1,7 +1,12 @@
 // The flow head's sampling fast path against the reference path: FlowTransformer::velocity (workspace,
 // column-split threads, precomputed step times) must equal forward() in evaluation mode; the sampler through
-// FlowMatching must equal one driven by forward(); ForkJoin must cover every index once and rethrow.
+// FlowMatching must equal one driven by forward(); ForkJoin must cover every index once and rethrow; the
+// sampling loops with the real network must not allocate after their first step.
+#include "support/allocation_counter.hpp"
+
+#include <fcm/core/gemm.hpp>
 #include <fcm/core/parallel.hpp>
+#include <fcm/flow/diffusion.hpp>
 #include <fcm/flow/flow_matching.hpp>
 #include <fcm/flow/solver.hpp>
 #include <fcm/flow/transformer.hpp>
@@ -11,9 +16,13 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <limits>
+#include <optional>
 #include <span>
 #include <stdexcept>
 #include <string>
+#include <tuple>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -158,6 +167,46 @@ TEST_CASE("the packed GEMM kernel equals Eigen's product at every row count and 
   }
 }
 
+template <int AOrder, int BOrder, class T>
+void check_gemm(Index m, Index n, Index k, T alpha) {
+  using Dyn = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, AOrder>;
+  using DynB = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, BOrder>;
+  // Operands inside larger matrices, so the strides are not the widths.
+  const Dyn a_store = random<T>(m + 3, k + 5, 51);
+  const DynB b_store = random<T>(k + 2, n + 7, 52);
+  const auto a = a_store.block(1, 2, m, k);
+  const auto b = b_store.block(2, 3, k, n);
+  Matrix<T> c = random<T>(m + 1, n + 4, 53);
+  Matrix<T> ref = c;
+  ref.block(1, 2, m, n).noalias() += alpha * (a * b);
+  const Index lda = AOrder == Eigen::RowMajor ? a_store.cols() : a_store.rows();
+  const Index ldb = BOrder == Eigen::RowMajor ? b_store.cols() : b_store.rows();
+  fcm::detail::gemm_accumulate<AOrder, BOrder>(m, n, k, a.data(), lda, b.data(), ldb, c.data() + c.cols() + 2,
+                                               c.cols(), alpha);
+  // The summation order may differ (blocking, threads): the bound for k terms, k eps sum |a||b|, twice.
+  const double scale = static_cast<double>((a.cwiseAbs() * b.cwiseAbs()).maxCoeff()) * std::abs(double(alpha));
+  const double tol = 2.0 * double(k) * double(std::numeric_limits<T>::epsilon()) * scale;
+  INFO("m " << m << ", n " << n << ", k " << k << ", orders " << AOrder << BOrder);
+  CHECK(max_abs_diff(c, ref) <= tol);
+  CHECK(max_abs_diff(c, random<T>(m + 1, n + 4, 53)) > 0.0);  // it did add something
+}
+
+TEST_CASE("gemm_accumulate equals Eigen's product in every storage order", "[flow][perf]") {
+  // Small, odd, and past Eigen's 128 KB stack limit for its packing buffers (98 x 512 x 512, double).
+  for (const auto& [m, n, k] : {std::tuple<Index, Index, Index>{1, 1, 1}, {7, 3, 5}, {49, 49, 64}, {98, 512, 512},
+                                {13, 300, 1100}}) {
+    check_gemm<Eigen::RowMajor, Eigen::ColMajor>(m, n, k, 1.0);
+    check_gemm<Eigen::RowMajor, Eigen::RowMajor>(m, n, k, 0.25);
+    check_gemm<Eigen::ColMajor, Eigen::RowMajor>(m, n, k, -1.5);
+    check_gemm<Eigen::ColMajor, Eigen::ColMajor>(m, n, k, 2.0);
+    check_gemm<Eigen::RowMajor, Eigen::ColMajor, float>(m, n, k, 0.5f);
+  }
+  Matrix<double> c = Matrix<double>::Constant(2, 2, 3.0);
+  const Matrix<double> a = Matrix<double>::Ones(2, 0), b = Matrix<double>::Ones(0, 2);
+  fcm::detail::gemm_accumulate<Eigen::RowMajor, Eigen::RowMajor>(2, 2, 0, a.data(), 0, b.data(), 2, c.data(), 2, 1.0);
+  CHECK(c == Matrix<double>::Constant(2, 2, 3.0));  // k = 0 adds nothing
+}
+
 TEST_CASE("prepared step times give the same velocity, and other times still work", "[flow][perf]") {
   using Net = fcm::FlowTransformer<fcm::OrbitBlock<double>>;
   Net net(config());
@@ -184,6 +233,25 @@ TEST_CASE("prepared step times give the same velocity, and other times still wor
   Matrix<double> out;
   net.velocity(z, kPad, t, cond, out);
   CHECK(max_abs_diff(out, net.forward(z, kPad, t, text, kTextPad)) <= 1e-12 * max_abs(out));
+
+  // Over the memo limit nothing is precomputed (weights are still packed) and the result is the same.
+  // 3 samples x (2 blocks x 9 + 2 chunks) x 56 wide x 8 bytes = 26880 bytes per time.
+  net.set_step_memo_limit(3 * 26880 - 1);
+  auto capped = net.prepare(text, kTextPad);
+  net.prepare_times(capped, times);
+  CHECK(capped.step_mod.empty());
+  CHECK(capped.packed.size() == 2);
+  net.set_step_memo_limit(3 * 26880);
+  net.prepare_times(capped, times);
+  CHECK(capped.step_mod.size() == 3);
+  net.set_step_memo_limit(0);
+  net.prepare_times(capped, times);
+  REQUIRE(capped.step_mod.empty());
+  const Matrix<double> tp = Matrix<double>::Constant(3, 1, 0.25);
+  Matrix<double> unmemo, memo;
+  net.velocity(z, kPad, tp, capped, unmemo);
+  net.velocity(z, kPad, tp, cond, memo);
+  CHECK(max_abs_diff(unmemo, memo) <= 1e-12 * max_abs(memo));
 }
 
 // The reference model of the sampler: prepare() keeps the text and velocity() runs the full forward().
@@ -284,6 +352,151 @@ TEST_CASE("ForkJoin covers every index exactly once and rethrows a task's except
                     std::runtime_error);
   }
   CHECK_THROWS_AS(fcm::ForkJoin(0), std::invalid_argument);
+}
+
+// ---- no heap allocation in the solver loop -----------------------------------------------------------
+// Counted with the test executable's counting malloc (tests/support/allocation_counter.hpp): every thread,
+// Eigen and the standard library alike, from the end of step 1 to the end of the last step.
+struct CountFromStepTwo {
+  std::optional<fcm::test::CountAllocations>* counter;
+  long* allocations;
+  template <class S>
+  void operator()(const S& s) const {
+    if (s.step == 1) counter->emplace();
+    if (s.step == s.steps) *allocations = (*counter)->count();
+  }
+};
+
+template <class Generator, class Model, class T>
+long allocations_after_step_one(Generator& gen, const Model& model, const Matrix<T>& text, const Padding& text_pad,
+                                const Padding& pad, Index dim) {
+  std::optional<fcm::test::CountAllocations> counter;
+  long allocations = -1;
+  fcm::Rng rng(31);
+  const Matrix<T> z = gen.sample(model, text, text_pad, pad, dim, rng, CountFromStepTwo{&counter, &allocations});
+  REQUIRE(allocations >= 0);  // the callback ran at the last step
+  REQUIRE(z.allFinite());
+  return allocations;
+}
+
+// The network without its Workspace overload: every evaluation makes its buffers afresh, as a model that
+// forgot to reuse them would. The counter must see that.
+template <class Net>
+struct WithoutWorkspace {
+  using T = typename Net::Scalar;
+  const Net& net;
+  auto prepare(const Matrix<T>& text, const Padding& text_pad) const { return net.prepare(text, text_pad); }
+  template <class Cond>
+  void velocity(const Matrix<T>& z, const Padding& pad, const Matrix<T>& t, const Cond& c, Matrix<T>& out) const {
+    net.velocity(z, pad, t, c, out);
+  }
+};
+
+TEST_CASE("the allocation counter sees Eigen, standard containers and worker threads", "[flow][alloc]") {
+  if (!fcm::test::allocation_counting_available()) {
+    WARN("SKIPPED: AddressSanitizer owns malloc in this build, so allocations are not counted");
+    return;
+  }
+  {
+    fcm::test::CountAllocations count;
+    Matrix<float> m(64, 64);
+    m.setZero();
+    CHECK(count.count() >= 1);
+  }
+  {
+    fcm::test::CountAllocations count;
+    std::vector<int> v(100, 1);
+    CHECK(count.count() >= 1);
+    CHECK(v[99] == 1);
+  }
+  {
+    const fcm::ForkJoin par(2);
+    par.split(2, [](Index, Index, int) {});  // the workers exist before counting starts
+    std::atomic<double> sum{0.0};
+    fcm::test::CountAllocations count;
+    par.split(2, [&](Index b, Index, int) {
+      if (b == 1) sum = Matrix<double>::Ones(50, 50).eval().sum();  // a temporary on the worker
+    });
+    CHECK(sum == 2500.0);
+    CHECK(count.count() >= 1);
+  }
+  {
+    fcm::test::CountAllocations count;
+    const Matrix<float> a = Matrix<float>::Ones(8, 8);
+    Matrix<float> b(8, 8);
+    const long before = count.count();
+    b.noalias() = a * a;  // into existing storage: nothing new
+    CHECK(count.count() == before);
+    CHECK(b(0, 0) == 8.0f);
+  }
+}
+
+template <class Block>
+void check_flow_loop_allocates_nothing(const fcm::FlowTransformerConfig& cfg) {
+  using T = typename Block::Scalar;
+  using Net = fcm::FlowTransformer<Block>;
+  Net net(cfg);
+  randomize<T>(net, 40);
+  const Matrix<T> text = random<T>(kTextPad.rows(), cfg.text_dim, 41);
+  const Padding one_pad(5, {4}), one_text_pad(3, {3});
+  const Matrix<T> one_text = random<T>(one_text_pad.rows(), cfg.text_dim, 42);
+  using Split = typename Net::Split;
+  const std::vector<std::pair<int, Split>> runs = {
+      {1, Split::Auto}, {2, Split::Samples}, {2, Split::Columns}, {3, Split::Auto}};
+  // With the step memo (adaLN outputs precomputed for every time) and without it (limit 0: computed each step).
+  for (std::size_t memo_limit : {net.step_memo_limit(), std::size_t(0)})
+  for (const auto& [threads, split] : runs) {
+    net.set_threads(threads, split);
+    net.set_step_memo_limit(memo_limit);
+    for (bool cfg_on : {true, false}) {
+      fcm::FlowMatchingConfig fc;
+      fc.steps = 4;
+      fc.cfg = cfg_on;
+      fcm::FlowMatching<fcm::Euler<T>> euler(fc);
+      fcm::FlowMatching<fcm::Heun<T>> heun(fc);
+      fcm::FlowMatching<fcm::RK4<T>> rk4(fc);
+      INFO("threads " << threads << ", split " << static_cast<int>(split) << ", cfg " << cfg_on << ", memo limit "
+                       << memo_limit);
+      CHECK(allocations_after_step_one(euler, net, text, kTextPad, kPad, cfg.latent_dim) == 0);
+      CHECK(allocations_after_step_one(heun, net, text, kTextPad, kPad, cfg.latent_dim) == 0);
+      CHECK(allocations_after_step_one(rk4, net, text, kTextPad, kPad, cfg.latent_dim) == 0);
+      // One sample: with guidance, the paper's batch of 2 (split by sample on 2 threads).
+      CHECK(allocations_after_step_one(euler, net, one_text, one_text_pad, one_pad, cfg.latent_dim) == 0);
+
+      fcm::DiffusionConfig dc;
+      dc.train_steps = 50;
+      dc.steps = 4;
+      dc.cfg = cfg_on;
+      for (auto sampler : {fcm::DiffusionSampler::Ddpm, fcm::DiffusionSampler::Ddim}) {
+        dc.sampler = sampler;
+        fcm::Diffusion<T> diffusion(dc);
+        CHECK(allocations_after_step_one(diffusion, net, text, kTextPad, kPad, cfg.latent_dim) == 0);
+      }
+    }
+  }
+  // The same loop around a network that allocates per evaluation is caught: the check can fail.
+  net.set_threads(1);
+  net.set_step_memo_limit(std::size_t(64) << 20);
+  fcm::FlowMatching<fcm::Euler<T>> euler;
+  CHECK(allocations_after_step_one(euler, WithoutWorkspace<Net>{net}, text, kTextPad, kPad, cfg.latent_dim) > 0);
+}
+
+TEST_CASE("the flow and diffusion sampling loops allocate nothing after the first step with Orbit blocks", "[flow][alloc]") {
+  if (!fcm::test::allocation_counting_available()) {
+    WARN("SKIPPED: AddressSanitizer owns malloc in this build, so allocations are not counted");
+    return;
+  }
+  check_flow_loop_allocates_nothing<fcm::OrbitBlock<float>>(kernel_config());
+  check_flow_loop_allocates_nothing<fcm::OrbitBlock<double>>(config());
+}
+
+TEST_CASE("the flow and diffusion sampling loops allocate nothing after the first step with Nova blocks", "[flow][alloc]") {
+  if (!fcm::test::allocation_counting_available()) {
+    WARN("SKIPPED: AddressSanitizer owns malloc in this build, so allocations are not counted");
+    return;
+  }
+  check_flow_loop_allocates_nothing<fcm::NovaBlock<float>>(kernel_config());
+  check_flow_loop_allocates_nothing<fcm::NovaBlock<double>>(config());
 }
 
 }  // namespace

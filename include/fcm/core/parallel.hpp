@@ -157,8 +157,14 @@ class ForkJoin {
       }
     };
 #if defined(_OPENMP)
-#pragma omp parallel num_threads(nt)
-    range(omp_get_thread_num(), omp_get_num_threads());  // the team may be smaller than asked (nesting)
+    // Always a team of threads(), whose members past nt have no range: libgomp reuses its last team only
+    // when the size matches, and builds (allocates) a new one otherwise, so alternating sizes would allocate
+    // on every call. The team may be smaller than asked (nesting).
+#pragma omp parallel num_threads(threads_)
+    {
+      const int of = std::min(nt, omp_get_num_threads());
+      if (omp_get_thread_num() < of) range(omp_get_thread_num(), of);
+    }
 #else
     struct Closure {
       decltype(range)* r;

@@ -9,6 +9,7 @@
 #include <cstdint>
 #include <stdexcept>
 #include <string>
+#include <string_view>
 #include <vector>
 
 namespace fcm {
@@ -40,10 +41,11 @@ std::string shape_of(const Eigen::EigenBase<Derived>& m) {
   return shape_string(m.rows(), m.cols());
 }
 
-inline void require_shape(const std::string& what, Index rows, Index cols, Index want_rows, Index want_cols) {
+// `what` is a view so that a check that passes builds no string (the sampler's loop allocates nothing).
+inline void require_shape(std::string_view what, Index rows, Index cols, Index want_rows, Index want_cols) {
   if ((want_rows >= 0 && rows != want_rows) || (want_cols >= 0 && cols != want_cols))
-    throw ShapeError(what + ": expected shape " + shape_string(want_rows, want_cols) + " (-1 = any), got " +
-                     shape_string(rows, cols));
+    throw ShapeError(std::string(what) + ": expected shape " + shape_string(want_rows, want_cols) +
+                     " (-1 = any), got " + shape_string(rows, cols));
 }
 
 // Which rows of a [B*T, D] batch are real: sample b occupies rows b*T .. b*T + lengths[b] - 1; the rest
@@ -73,10 +75,10 @@ struct Padding {
     for (Index l : lengths) n += l;
     return n;
   }
-  void check_rows(const std::string& what, Index rows_) const {
+  void check_rows(std::string_view what, Index rows_) const {
     if (rows_ != rows())
-      throw ShapeError(what + ": a batch of " + std::to_string(batch) + " x " + std::to_string(time) + " needs " +
-                       std::to_string(rows()) + " rows, got " + std::to_string(rows_));
+      throw ShapeError(std::string(what) + ": a batch of " + std::to_string(batch) + " x " + std::to_string(time) +
+                       " needs " + std::to_string(rows()) + " rows, got " + std::to_string(rows_));
   }
 };
 

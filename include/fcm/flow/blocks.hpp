@@ -309,6 +309,8 @@ class OrbitBlock {
 
   // c [B, dim] -> the adaLN output [B, 9*dim] that infer() takes (rows of any batch of conditions).
   Matrix<T> modulation(const Matrix<T>& c) const { return adaln_.forward(c); }
+  void modulation_into(const Matrix<T>& silu_c, Matrix<T>& out) const { adaln_.forward_activated_into(silu_c, out); }
+  Index modulation_width() const { return adaln_.out_width(); }
 
   // Packed copies of the latent-side weights for infer() (valid until the weights change).
   FlowBlockPacked<T> pack_weights() const { return detail::pack_block(self_attn_, cross_attn_, mlp_); }
@@ -477,6 +479,8 @@ class NovaBlock {
 
   // c [B, dim] -> the adaLN output [B, 2*dim] that infer() takes (rows of any batch of conditions).
   Matrix<T> modulation(const Matrix<T>& c) const { return adaln_.forward(c); }
+  void modulation_into(const Matrix<T>& silu_c, Matrix<T>& out) const { adaln_.forward_activated_into(silu_c, out); }
+  Index modulation_width() const { return adaln_.out_width(); }
 
   // Packed copies of the latent-side weights for infer() (valid until the weights change).
   FlowBlockPacked<T> pack_weights() const { return detail::pack_block(self_attn_, cross_attn_, mlp_); }

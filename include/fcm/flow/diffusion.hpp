@@ -150,6 +150,10 @@ class Diffusion {
       throw std::invalid_argument("Diffusion::sample_from: DDPM and DDIM with eta > 0 need an Rng, got nullptr");
     zero_padding(x, pad);
     GuidedModel<T, Model> guided(model, text, text_pad, pad, x.cols(), cfg_.cfg_scale, cfg_.cfg);
+    std::vector<T> times;  // the network times of all steps, so the model can precompute per-time work
+    times.reserve(timesteps_.size());
+    for (int k : timesteps_) times.push_back(static_cast<T>(network_time(k)));
+    guided.prepare_times(times);
     out_.resize(x.rows(), x.cols());
     x0_.resize(x.rows(), x.cols());
     eps_.resize(x.rows(), x.cols());

@@ -26,8 +26,10 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstddef>
 #include <span>
 #include <string>
+#include <string_view>
 #include <utility>
 #include <vector>
 
@@ -115,6 +117,13 @@ class FlowTimeEmbedding {
   Matrix<T> forward(const Matrix<T>& t, Context* ctx = nullptr) const {
     return fc2_.forward(act_.forward(fc1_.forward(features_.forward(t), ctx ? &ctx->fc1 : nullptr), ctx ? &ctx->act : nullptr),
                         ctx ? &ctx->fc2 : nullptr);
+  }
+  // Inference into reused buffers: features [B, d] and hidden [B, 4d] are scratch, out [B, d].
+  void forward_into(const Matrix<T>& t, Matrix<T>& features, Matrix<T>& hidden, Matrix<T>& out) const {
+    features_.forward_into(t, features);
+    fc1_.forward_into(features, hidden);
+    act_.forward_into(hidden, hidden);
+    fc2_.forward_into(hidden, out);
   }
   void backward(const Context& ctx, const Matrix<T>& dy) {
     fc1_.backward(ctx.fc1, act_.backward(ctx.act, fc2_.backward(ctx.fc2, dy)));
@@ -271,6 +280,10 @@ class FlowTransformer {
   // Readies cond for a sampling loop over the given times (any order, duplicates allowed): the adaLN outputs
   // at those times, so that velocity() at one of them (every sample at the same t) only looks them up
   // (other times still work), and packed weights for the GEMM kernel. Rebuild after any parameter update.
+  // The memo holds (blocks' adaLN widths + the final layer's) x batch values per distinct time, ~0.56 MB per
+  // time for the paper's Orbit with guidance: it is built only while it stays under step_memo_limit()
+  // (a 40-step RK4 run needs ~45 MB; 1000 DDPM steps would need 560 MB). Beyond it velocity() computes the
+  // adaLN outputs each step, still without allocating.
   void prepare_times(FlowCondition<T>& cond, std::span<const T> times) const {
     cond.packed.assign(blocks_.size(), {});
     ForkJoin(threads_).split(static_cast<Index>(blocks_.size()), [&](Index b0, Index b1, int) {
@@ -284,7 +297,10 @@ class FlowTransformer {
     const Index batch = cond.pooled.rows(), n = static_cast<Index>(k.size());
     cond.step_times.clear();
     cond.step_mod.clear();
-    if (n == 0) return;
+    Index width = final_adaln_.out_width();
+    for (const Block& b : blocks_) width += b.modulation_width();
+    const double memo_bytes = double(n) * double(batch) * double(width) * double(sizeof(T));
+    if (n == 0 || memo_bytes > double(step_memo_limit_)) return;
     Matrix<T> t(n * batch, 1);
     for (Index i = 0; i < n; ++i) t.middleRows(i * batch, batch).setConstant(k[static_cast<size_t>(i)]);
     Matrix<T> c = time_.forward(t);
@@ -301,9 +317,11 @@ class FlowTransformer {
     FlowBlockWorkspace<T> block;
     Matrix<T> h;                  // [B*n, d] the residual stream
     std::vector<Matrix<T>> mod;   // per block, then the final layer: [B, chunks*d] (times not prepared)
+    Matrix<T> time_features, time_hidden, c, silu_c;  // [B, d], [B, 4d], [B, d], [B, d] (times not prepared)
     struct Group {                // one thread's samples when the batch is split by samples
       FlowBlockWorkspace<T> block;
       Matrix<T> z, h, out;
+      Padding pad;  // its samples' padding: lengths keep their capacity across calls
     };
     std::vector<Group> groups;
   };
@@ -322,6 +340,10 @@ class FlowTransformer {
   }
   int threads() const { return threads_; }
   Split split() const { return split_; }
+
+  // The most memory prepare_times() may spend on precomputed adaLN outputs (a runtime setting; see there).
+  void set_step_memo_limit(std::size_t bytes) { step_memo_limit_ = bytes; }
+  std::size_t step_memo_limit() const { return step_memo_limit_; }
 
   // z [B*n, latent_dim] with pad, t [B, 1], a prepared condition -> out [B*n, latent_dim], padded rows 0.
   void velocity(const Matrix<T>& z, const Padding& pad, const Matrix<T>& t, const FlowCondition<T>& cond,
@@ -347,12 +369,13 @@ class FlowTransformer {
     if (step >= 0) {
       mods = &cond.step_mod;
       m0 = step * pad.batch;
-    } else {
-      Matrix<T> c = time_.forward(t);
-      c += cond.pooled;
+    } else {  // the same arithmetic as forward(), into the workspace; SiLU(c) shared by every adaLN
+      time_.forward_into(t, ws.time_features, ws.time_hidden, ws.c);
+      ws.c += cond.pooled;
+      act_.forward_into(ws.c, ws.silu_c);
       ws.mod.resize(blocks_.size() + 1);
-      for (size_t i = 0; i < blocks_.size(); ++i) ws.mod[i] = blocks_[i].modulation(c);
-      ws.mod.back() = final_adaln_.forward(c);
+      for (size_t i = 0; i < blocks_.size(); ++i) blocks_[i].modulation_into(ws.silu_c, ws.mod[i]);
+      final_adaln_.forward_activated_into(ws.silu_c, ws.mod.back());
     }
 
     out.resize(pad.rows(), cfg_.latent_dim);
@@ -366,7 +389,10 @@ class FlowTransformer {
     ws.groups.resize(static_cast<size_t>(groups));
     ForkJoin(groups).split(pad.batch, [&](Index b0, Index b1, int g) {
       auto& grp = ws.groups[static_cast<size_t>(g)];
-      const Padding sub(pad.time, std::vector<Index>(pad.lengths.begin() + b0, pad.lengths.begin() + b1));
+      Padding& sub = grp.pad;
+      sub.time = pad.time;
+      sub.batch = b1 - b0;
+      sub.lengths.assign(pad.lengths.begin() + b0, pad.lengths.begin() + b1);
       grp.z = z.middleRows(b0 * pad.time, sub.rows());
       grp.out.resize(sub.rows(), cfg_.latent_dim);
       latent_pass(grp.z, sub, b0, *mods, m0 + b0, cond, grp.block, grp.h, grp.out, ForkJoin(1));
@@ -436,17 +462,21 @@ class FlowTransformer {
   FlowTextConditioner<T>& text_conditioner() { return text_; }
 
  private:
-  void check_latent(const std::string& what, const Matrix<T>& z, const Padding& pad, const Matrix<T>& t,
+  // Messages are built only when a check fails: velocity() runs this every solver step.
+  void check_latent(const char* who, const Matrix<T>& z, const Padding& pad, const Matrix<T>& t,
                     const Padding& text_pad) const {
-    require_shape(what + " z", z.rows(), z.cols(), -1, cfg_.latent_dim);
-    pad.check_rows(what + " z (latent padding)", z.rows());
+    const std::string_view what(who);
+    if (z.cols() != cfg_.latent_dim)
+      require_shape(std::string(what) + " z", z.rows(), z.cols(), -1, cfg_.latent_dim);
+    if (z.rows() != pad.rows()) pad.check_rows(std::string(what) + " z (latent padding)", z.rows());
     if (pad.time > cfg_.max_len)
-      throw ShapeError(what + ": " + std::to_string(pad.time) + " latent frames exceed max_len " +
+      throw ShapeError(std::string(what) + ": " + std::to_string(pad.time) + " latent frames exceed max_len " +
                        std::to_string(cfg_.max_len));
-    require_shape(what + " t (one time per sample)", t.rows(), t.cols(), pad.batch, 1);
+    if (t.rows() != pad.batch || t.cols() != 1)
+      require_shape(std::string(what) + " t (one time per sample)", t.rows(), t.cols(), pad.batch, 1);
     if (text_pad.batch != pad.batch)
-      throw ShapeError(what + ": text padding has " + std::to_string(text_pad.batch) + " samples, latent padding " +
-                       std::to_string(pad.batch));
+      throw ShapeError(std::string(what) + ": text padding has " + std::to_string(text_pad.batch) +
+                       " samples, latent padding " + std::to_string(pad.batch));
   }
 
   // The latent side of samples [s0, s0 + pad.batch) of the condition's batch: z [pad.rows(), latent] ->
@@ -509,6 +539,8 @@ class FlowTransformer {
   FlowTransformerConfig cfg_;
   int threads_ = 1;
   Split split_ = Split::Auto;
+  std::size_t step_memo_limit_ = std::size_t(64) << 20;
+  Silu<T> act_;  // the SiLU in front of every adaLN (inside AdaLnModulation in the training path)
   Linear<T> input_;
   LearnedPositionalEmbedding<T> pos_;
   FlowTimeEmbedding<T> time_;

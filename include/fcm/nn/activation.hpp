@@ -77,6 +77,8 @@ class Silu {
     if (ctx) ctx->x = x;
     return (x.array() / (T(1) + (-x.array()).exp())).matrix();
   }
+  // Inference into a reused buffer (resized only when its shape differs); the same arithmetic as forward().
+  void forward_into(const Matrix<T>& x, Matrix<T>& y) const { y = (x.array() / (T(1) + (-x.array()).exp())).matrix(); }
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dy) const {
     require_shape("Silu.backward gradient", dy.rows(), dy.cols(), ctx.x.rows(), ctx.x.cols());
     const Eigen::Array<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> s = T(1) / (T(1) + (-ctx.x.array()).exp());

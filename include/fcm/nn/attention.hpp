@@ -11,6 +11,7 @@
 // output exactly 0 (as if every query were padded) instead of PyTorch's NaN from a softmax over -inf.
 #pragma once
 
+#include "fcm/core/gemm.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/nn/linear.hpp"
@@ -211,7 +212,9 @@ class MultiHeadAttention {
   //   head_norm(q, rows, h): QK RMSNorm of head h on rows [r0, r0 + n) of q (no-op without qk_norm);
   //   attend_head(...): one (sample, head h) of attend(): queries rows [q0, q0 + lq) of q, keys/values rows
   //     [k0, k0 + lk) of k, v; writes o's rows [q0, q0 + lq) of head h (the caller zeroes the rest of the
-  //     sample, and all of it when lk == 0); `scores` and `red` are scratch.
+  //     sample, and all of it when lk == 0); `scores` and `red` are scratch that only grows, and the
+  //     products allocate nothing after the first call of a size (core/gemm.hpp): the sampler calls this
+  //     for every (sample, head) of every step.
   void q_head_norm(Matrix<T>& q, Index r0, Index n, Index h) const {
     if (cfg_.qk_norm) q_norm_.forward_inplace(q.block(r0, h * hd_, n, hd_));
   }
@@ -221,8 +224,19 @@ class MultiHeadAttention {
   void attend_head(const Matrix<T>& q, const Matrix<T>& k, const Matrix<T>& v, Index q0, Index lq, Index k0,
                    Index lk, Index h, Matrix<T>& o, Matrix<T>& scores, Eigen::Matrix<T, Eigen::Dynamic, 1>& red) const {
     if (lq == 0 || lk == 0) return;
-    attend_block(q, k, q0, k0, lq, lk, h, scores, red);
-    o.block(q0, h * hd_, lq, hd_).noalias() = scores * v.block(k0, h * hd_, lk, hd_);
+    if (scores.size() < lq * lk) scores.resize(lq, lk);
+    if (red.size() < lq) red.resize(lq);
+    Eigen::Map<Matrix<T>> s(scores.data(), lq, lk);
+    auto r = red.head(lq);
+    s.setZero();
+    detail::gemm_accumulate<Eigen::RowMajor, Eigen::ColMajor>(lq, lk, hd_, q.data() + q0 * q.cols() + h * hd_, q.cols(),
+                                                             k.data() + k0 * k.cols() + h * hd_, k.cols(), s.data(),
+                                                             lk, T(1) / std::sqrt(T(hd_)));
+    softmax_rows(s, r);
+    o.block(q0, h * hd_, lq, hd_).setZero();
+    detail::gemm_accumulate<Eigen::RowMajor, Eigen::RowMajor>(lq, hd_, lk, s.data(), lk,
+                                                             v.data() + k0 * v.cols() + h * hd_, v.cols(),
+                                                             o.data() + q0 * o.cols() + h * hd_, o.cols(), T(1));
   }
   // Rows of y that must be exactly 0 after out_proj (see the masking note at the top).
   static void zero_silent(Matrix<T>& y, const Padding& qpad, const Padding& kpad) { zero_silent_rows(y, qpad, kpad); }
@@ -321,6 +335,12 @@ class MultiHeadAttention {
     const T scale = T(1) / std::sqrt(T(hd_));
     s.resize(lq, lk);
     s.noalias() = (scale * q.block(q0, h * hd_, lq, hd_)) * k.block(k0, h * hd_, lk, hd_).transpose();
+    softmax_rows(s, red);
+  }
+
+  // Each row of s (scaled scores) -> its softmax, in place; red [rows] is scratch of exactly that size.
+  template <class S, class R>
+  static void softmax_rows(S& s, R& red) {
     red = s.rowwise().maxCoeff();  // evaluated first: s is overwritten below
     s = (s.array().colwise() - red.array()).exp().matrix();
     red = s.rowwise().sum();

@@ -153,9 +153,17 @@ class TimestepFeatures {
   // t [B, 1] -> [B, dim]. The phases s*t*f reach ~1000 rad, where float rounding of the argument alone costs
   // ~1e-4; they are formed in double so float features are accurate to float rounding of the result.
   Matrix<T> forward(const Matrix<T>& t, Context* ctx = nullptr) const {
+    Matrix<T> y;
+    forward_into(t, y);
+    if (ctx) ctx->t = t;
+    return y;
+  }
+  // Into a reused buffer (resized only when its shape differs).
+  void forward_into(const Matrix<T>& t, Matrix<T>& y) const {
     require_shape("TimestepFeatures.forward t", t.rows(), t.cols(), -1, 1);
     const Index half = cfg_.dim / 2;
-    Matrix<T> y = Matrix<T>::Zero(t.rows(), cfg_.dim);
+    y.resize(t.rows(), cfg_.dim);
+    y.setZero();
     for (Index i = 0; i < half; ++i) {
       const double f = frequency(i);
       for (Index b = 0; b < t.rows(); ++b) {
@@ -164,8 +172,6 @@ class TimestepFeatures {
         y(b, half + i) = static_cast<T>(std::sin(a));
       }
     }
-    if (ctx) ctx->t = t;
-    return y;
   }
 
   // dt = s * sum_i f_i * (cos(a_i) * dy_sin_i - sin(a_i) * dy_cos_i), a_i = s t f_i

@@ -1,6 +1,7 @@
 // Linear: y = x W^T + b, PyTorch's weight layout [out, in].
 #pragma once
 
+#include "fcm/core/gemm.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -135,10 +136,24 @@ class Linear {
 
   // Inference into a reused buffer: columns [c0, c0 + nc) of y [N, out] (already that shape) get
   // x W[c0 .. c0+nc)^T + b[c0 .. c0+nc). Callers split the columns between threads (core/parallel.hpp).
+  // Allocation-free after the first call of a size (core/gemm.hpp), unlike Eigen's operator*.
   void forward_columns(const Matrix<T>& x, Matrix<T>& y, Index c0, Index nc) const {
     auto yc = y.middleCols(c0, nc);
-    yc.noalias() = x * weight_.value.middleRows(c0, nc).transpose();
-    if (cfg_.bias) yc.rowwise() += bias_.value.row(0).segment(c0, nc);
+    if (cfg_.bias)
+      yc.rowwise() = bias_.value.row(0).segment(c0, nc);
+    else
+      yc.setZero();
+    // W [out, in] row-major: its rows c0.. read as the column-major [in, nc] matrix W^T, stride in.
+    detail::gemm_accumulate<Eigen::RowMajor, Eigen::ColMajor>(x.rows(), nc, cfg_.in, x.data(), x.cols(),
+                                                             weight_.value.data() + c0 * cfg_.in, cfg_.in,
+                                                             y.data() + c0, y.cols(), T(1));
+  }
+
+  // x [N, in] -> y [N, out] into a reused buffer (resized only when its shape differs), allocation-free.
+  void forward_into(const Matrix<T>& x, Matrix<T>& y) const {
+    require_shape("Linear.forward input", x.rows(), x.cols(), -1, cfg_.in);
+    y.resize(x.rows(), cfg_.out);
+    forward_columns(x, y, 0, cfg_.out);
   }
 
   // The weight in the kernel's layout (empty where there is no kernel; see PackedWeight).

@@ -158,6 +158,15 @@ class AdaLnModulation {
     return linear_.forward(act_.forward(c, ctx ? &ctx->act : nullptr), ctx ? &ctx->linear : nullptr);
   }
 
+  Index out_width() const { return cfg_.chunks * cfg_.dim; }  // chunks * dim
+
+  // Inference: silu_c = SiLU(c) [B, cond_dim], computed once by a caller with several modulations of the
+  // same c, -> out [B, chunks*dim] (a reused buffer). Equals forward(c).
+  void forward_activated_into(const Matrix<T>& silu_c, Matrix<T>& out) const {
+    require_shape("AdaLnModulation.forward SiLU(c)", silu_c.rows(), silu_c.cols(), -1, cfg_.cond_dim);
+    linear_.forward_into(silu_c, out);
+  }
+
   // dout [B, chunks*dim] -> dc [B, cond_dim]
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dout) {
     return act_.backward(ctx.act, linear_.backward(ctx.linear, dout));
