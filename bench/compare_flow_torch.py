@@ -3,7 +3,11 @@ full 40-step classifier-free-guided Euler sample, at 1 and 2 threads, for the Or
 the paper's size (15 blocks, d 512, 8 heads, MLP 2048, 49 latent frames, 32 text tokens, latent 256).
 
     /usr/bin/python3 bench/compare_flow_torch.py /tmp/fcm-bench-build/bench/fcm_bench_flow \\
-        [--repetitions 5] [--sample-repetitions 3] [--blocks orbit,nova]
+        [--rounds 3] [--repetitions 3] [--sample-repetitions 1] [--blocks orbit,nova]
+
+Each round times fcm (1 and 2 threads) and then torch (1 and 2 threads); the rounds alternate the two so
+that a change of the machine's load hits both. The table gives medians over rounds, and the ratio column is
+the median of the per-round ratios.
 
 The torch network is written here from docs/flow.md's equations (tests/parity/gen_flow.py holds the parity
 port, but it writes fixtures when imported). It runs the way a torch sampler would: float32 under
@@ -190,10 +194,13 @@ def fcm_times(binary, threads, reps, sample_reps):
     out = {}
     for pattern, r in ((f"BM_FlowVelocity<.*>/{threads}/0/", reps), (f"BM_FlowSample<.*>/{threads}/0/", sample_reps)):
         res = subprocess.run([binary, f"--benchmark_filter={pattern}", "--benchmark_format=json",
-                              f"--benchmark_repetitions={r}", "--benchmark_report_aggregates_only=true"],
+                              f"--benchmark_repetitions={r}",
+                              f"--benchmark_report_aggregates_only={'true' if r > 1 else 'false'}"],
                              env=env, check=True, capture_output=True, text=True)
+        # With one repetition Google Benchmark reports the run itself and no aggregates.
+        wanted = "median" if r > 1 else None
         for b in json.loads(res.stdout)["benchmarks"]:
-            if b.get("aggregate_name") != "median":
+            if b.get("aggregate_name") != wanted:
                 continue
             name = b["run_name"]
             block = "orbit" if "<Orbit" in name else "nova"
@@ -209,28 +216,47 @@ def main():
         return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("binary")
-    ap.add_argument("--repetitions", type=int, default=5)
-    ap.add_argument("--sample-repetitions", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=3, help="fcm-then-torch rounds; medians over them")
+    ap.add_argument("--repetitions", type=int, default=3, help="velocity repetitions per round")
+    ap.add_argument("--sample-repetitions", type=int, default=1, help="sample repetitions per round")
     ap.add_argument("--blocks", default="orbit,nova")
     args = ap.parse_args()
     blocks = args.blocks.split(",")
     print(f"torch {torch.__version__}, OPENBLAS_CORETYPE={os.environ.get('OPENBLAS_CORETYPE', '(unset)')}, "
           f"load {os.getloadavg()[0]:.2f}", flush=True)
-    fcm = {th: fcm_times(args.binary, th, args.repetitions, args.sample_repetitions) for th in (1, 2)}
-    tor = {(b, th): torch_times(b, th, args.repetitions, args.sample_repetitions) for b in blocks for th in (1, 2)}
+    rounds = []
+    for r in range(args.rounds):
+        fcm = {th: fcm_times(args.binary, th, args.repetitions, args.sample_repetitions) for th in (1, 2)}
+        tor = {(b, th): torch_times(b, th, args.repetitions, args.sample_repetitions) for b in blocks for th in (1, 2)}
+        rounds.append((fcm, tor))
+        print(f"round {r + 1}/{args.rounds} done, load {os.getloadavg()[0]:.2f}", flush=True)
     print(f"load after {os.getloadavg()[0]:.2f}\n")
+
+    def med(values):
+        return statistics.median(values)
+
     print("| what | fcm 1T | fcm 2T | torch 1T | torch 2T | best torch / best fcm |")
     print("|---|---:|---:|---:|---:|---:|")
     for b in blocks:
         for kind, label, k in (("velocity", "one velocity eval (batch 2)", 0), ("euler", "40-step CFG Euler sample", 1)):
-            f1, f2 = fcm[1][(b, kind)], fcm[2][(b, kind)]
-            t1, t2 = tor[(b, 1)][k], tor[(b, 2)][k]
+            f1 = med([fcm[1][(b, kind)] for fcm, _ in rounds])
+            f2 = med([fcm[2][(b, kind)] for fcm, _ in rounds])
+            t1 = med([tor[(b, 1)][k] for _, tor in rounds])
+            t2 = med([tor[(b, 2)][k] for _, tor in rounds])
+            ratio = med([min(tor[(b, 1)][k], tor[(b, 2)][k]) / min(fcm[1][(b, kind)], fcm[2][(b, kind)])
+                         for fcm, tor in rounds])
             unit, mul = ("ms", 1e3) if kind == "velocity" else ("s", 1.0)
             print(f"| {b} {label} | {f1 * mul:.3g} {unit} | {f2 * mul:.3g} {unit} | {t1 * mul:.3g} {unit} | "
-                  f"{t2 * mul:.3g} {unit} | {min(t1, t2) / min(f1, f2):.2f} |")
+                  f"{t2 * mul:.3g} {unit} | {ratio:.2f} |")
         for th in (1, 2):
-            if (b, "heun") in fcm[th]:
-                print(f"| {b} 40-step CFG Heun sample (fcm only), {th}T | {fcm[th][(b, 'heun')]:.3g} s | | | | |")
+            if (b, "heun") in rounds[0][0][th]:
+                print(f"| {b} 40-step CFG Heun sample (fcm only), {th}T | "
+                      f"{med([fcm[th][(b, 'heun')] for fcm, _ in rounds]):.3g} s | | | | |")
+    print("\nper round, 40-step CFG Euler sample, best fcm / best torch (s):")
+    for n, (fcm, tor) in enumerate(rounds):
+        cells = [f"{b} {min(fcm[1][(b, 'euler')], fcm[2][(b, 'euler')]):.3g} / "
+                 f"{min(tor[(b, 1)][1], tor[(b, 2)][1]):.3g}" for b in blocks]
+        print(f"  round {n + 1}: " + ", ".join(cells))
     return 0
 
 
