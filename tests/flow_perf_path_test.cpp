@@ -113,7 +113,7 @@ void check_velocity_equals_forward(const fcm::FlowTransformerConfig& cfg, double
     if (prepared) {
       const std::vector<T> times = {T(0.55), T(0.2)};
       net.prepare_times(cond, times);
-      REQUIRE(cond.packed.size() == 2);
+      REQUIRE(cond.packed->blocks.size() == 2);
     }
     using Split = typename fcm::FlowTransformer<Block>::Split;
     // Auto on 2 threads splits the 3 samples by columns, on 3 threads by samples; then both forced.
@@ -240,7 +240,7 @@ TEST_CASE("prepared step times give the same velocity, and other times still wor
   auto capped = net.prepare(text, kTextPad);
   net.prepare_times(capped, times);
   CHECK(capped.step_mod.empty());
-  CHECK(capped.packed.size() == 2);
+  CHECK(capped.packed->blocks.size() == 2);
   net.set_step_memo_limit(3 * 26880);
   net.prepare_times(capped, times);
   CHECK(capped.step_mod.size() == 3);
@@ -323,6 +323,39 @@ void check_prepared_times() {
   INFO(Solver::name);
   CHECK(prepared.size() == called.size());
   CHECK(sorted_unique(prepared) == sorted_unique(called));  // bit-exact floats: every step hits the memo
+}
+
+TEST_CASE("pinned weights are shared by every condition and give the same samples", "[flow][perf]") {
+  using Net = fcm::FlowTransformer<fcm::OrbitBlock<float>>;
+  Net net(kernel_config());
+  randomize<float>(net, 60);
+  const Matrix<float> text = random<float>(kTextPad.rows(), 12, 61);
+  const std::vector<float> times = {0.0f, 0.5f};
+  auto c1 = net.prepare(text, kTextPad), c2 = net.prepare(text, kTextPad);
+  net.prepare_times(c1, times);
+  net.prepare_times(c2, times);
+  CHECK(c1.packed != c2.packed);  // unpinned: each condition packs its own copy
+  fcm::FlowMatchingConfig fc;
+  fc.steps = 5;
+  fcm::FlowMatching<fcm::Heun<float>> fm(fc);
+  fcm::Rng r1(62), r2(62);
+  const Matrix<float> unpinned = fm.sample(net, text, kTextPad, kPad, 32, r1);
+
+  net.pin_weights();
+  REQUIRE(net.weights_pinned());
+  net.prepare_times(c1, times);
+  net.prepare_times(c2, times);
+  CHECK(c1.packed == c2.packed);  // one shared copy
+  const Matrix<float> pinned = fm.sample(net, text, kTextPad, kPad, 32, r2);
+  CHECK(max_abs_diff(pinned, unpinned) == 0.0);
+  CHECK(max_abs(pinned) > 0.1);
+
+  const Net copy = net;  // a copy has weights of its own to change: it is not pinned
+  CHECK_FALSE(copy.weights_pinned());
+  net.unpin_weights();
+  CHECK_FALSE(net.weights_pinned());
+  net.prepare_times(c1, times);
+  CHECK(c1.packed != c2.packed);
 }
 
 TEST_CASE("the sampler announces exactly the times its solver evaluates at", "[flow][perf]") {

@@ -163,6 +163,27 @@ TEST_CASE("Model generation is deterministic in the seed and depends on seed and
   CHECK((a.features - e.features).cwiseAbs().maxCoeff() > 1e-4);
 }
 
+TEST_CASE("Model pins the flow weights at load and unpins them when the head is handed out for writing", "[model]") {
+  PaperOrbit m = PaperOrbit::load(shared_run().dir);
+  const PaperOrbit& cm = m;
+  REQUIRE(cm.head().network().weights_pinned());
+  const Generated a = m.generate("a person waves their right hand", 40, 7);
+  auto& net = m.head().network();  // writable access
+  CHECK_FALSE(net.weights_pinned());
+  const Generated b = m.generate("a person waves their right hand", 40, 7);
+  CHECK(a.features == b.features);  // the same weights, packed per sample now
+  // A change through the writable head is seen by the next sample (nothing stale is kept).
+  bool changed = false;
+  for (auto& [name, p] : fcm::named_parameters<float>(net))
+    if (name == "final.proj.bias") {
+      p->value.array() += 0.5f;  // shifts every velocity, hence z(1)
+      changed = true;
+    }
+  REQUIRE(changed);
+  const Generated c = m.generate("a person waves their right hand", 40, 7);
+  CHECK((a.features - c.features).cwiseAbs().maxCoeff() > 1e-4);
+}
+
 TEST_CASE("Model batch generation matches one-by-one generation with the same seeds", "[model]") {
   const PaperOrbit m = PaperOrbit::load(shared_run().dir);
   const std::vector<GenerateRequest> req = {{"a person walks forward, then turns left", 40, 3},

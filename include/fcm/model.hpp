@@ -248,6 +248,7 @@ class Model {
       throw std::invalid_argument("model directory '" + dir.string() + "': stage3/model.safetensors was trained with " +
                                   objective + ", this model type samples with " + Traits::name() +
                                   " (its metadata \"objective\" must be \"" + Traits::objective + "\")");
+    m.head_->network().pin_weights();  // loaded for inference: one packed copy for every sample
     return m;
   }
 
@@ -332,7 +333,12 @@ class Model {
   train::Autoencoder<R>& autoencoder() { return *ae_; }
   R& representation() { return ae_->representation(); }
   const Head& head() const { return *head_; }
-  Head& head() { return *head_; }
+  // Writable access drops the network's pinned packed weights (FlowTransformer::pin_weights), so sampling
+  // packs the current weights again; call head().network().pin_weights() once they are final.
+  Head& head() {
+    head_->network().unpin_weights();
+    return *head_;
+  }
   const motion::Normalizer& normalizer() const { return *norm_; }  // the feature bias applied
   static std::string generator_name() { return Traits::name(); }
 

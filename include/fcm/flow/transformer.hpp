@@ -27,6 +27,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstddef>
+#include <memory>
 #include <span>
 #include <string>
 #include <string_view>
@@ -79,6 +80,13 @@ inline const FlowTransformerConfig& validate(const FlowTransformerConfig& c) {
 }
 
 // The text side of one batch, prepared once and reused by every solver step.
+// Every latent-side Linear weight of the network in the GEMM kernel's layout (nn/linear.hpp PackedWeight).
+template <class T>
+struct FlowPackedWeights {
+  std::vector<FlowBlockPacked<T>> blocks;
+  PackedWeight<T> input, final;
+};
+
 template <class T>
 struct FlowCondition {
   Padding text_pad;
@@ -91,9 +99,9 @@ struct FlowCondition {
   std::vector<T> step_times;          // [K]
   std::vector<Matrix<T>> step_mod;    // per block, then the final layer: [K*B, chunks*d], row k*B + b
   // Also from prepare_times: the latent-side weights in the GEMM kernel's layout (empty without AVX-512).
-  // A copy of the weights (~14 MB per block at the paper's size), valid only for the weights it was built from.
-  std::vector<FlowBlockPacked<T>> packed;  // per block
-  PackedWeight<T> packed_input, packed_final;
+  // A copy of the weights (~13 MB per block at the paper's size), valid only for the weights it was built
+  // from; shared with the network's pinned copy when it has one (FlowTransformer::pin_weights).
+  std::shared_ptr<const FlowPackedWeights<T>> packed;
 };
 
 // ---------------------------------------------------------------------------------------------------------
@@ -285,12 +293,7 @@ class FlowTransformer {
   // (a 40-step RK4 run needs ~45 MB; 1000 DDPM steps would need 560 MB). Beyond it velocity() computes the
   // adaLN outputs each step, still without allocating.
   void prepare_times(FlowCondition<T>& cond, std::span<const T> times) const {
-    cond.packed.assign(blocks_.size(), {});
-    ForkJoin(threads_).split(static_cast<Index>(blocks_.size()), [&](Index b0, Index b1, int) {
-      for (Index i = b0; i < b1; ++i) cond.packed[static_cast<size_t>(i)] = blocks_[static_cast<size_t>(i)].pack_weights();
-    });
-    cond.packed_input = input_.pack();
-    cond.packed_final = final_proj_.pack();
+    cond.packed = pinned_.weights ? pinned_.weights : pack_weights();
     std::vector<T> k(times.begin(), times.end());
     std::sort(k.begin(), k.end());
     k.erase(std::unique(k.begin(), k.end()), k.end());
@@ -340,6 +343,15 @@ class FlowTransformer {
   }
   int threads() const { return threads_; }
   Split split() const { return split_; }
+
+  // Inference only: a promise that the parameters stay as they are until unpin_weights(). prepare_times()
+  // then shares one packed copy of the weights (made here) instead of packing its own for every sample: at
+  // the paper's size that copy is ~200 MB and costs 0.3-1 s to make, against ~2 s for the whole sample.
+  // Never pin while training: an optimizer writes the parameters in place, which the pinned copy would not
+  // see (fcm::Model pins at load and unpins when its head is handed out for writing).
+  void pin_weights() { pinned_.weights = pack_weights(); }
+  void unpin_weights() { pinned_.weights.reset(); }
+  bool weights_pinned() const { return pinned_.weights != nullptr; }
 
   // The most memory prepare_times() may spend on precomputed adaLN outputs (a runtime setting; see there).
   void set_step_memo_limit(std::size_t bytes) { step_memo_limit_ = bytes; }
@@ -462,6 +474,17 @@ class FlowTransformer {
   FlowTextConditioner<T>& text_conditioner() { return text_; }
 
  private:
+  std::shared_ptr<const FlowPackedWeights<T>> pack_weights() const {
+    auto p = std::make_shared<FlowPackedWeights<T>>();
+    p->blocks.resize(blocks_.size());
+    ForkJoin(threads_).split(static_cast<Index>(blocks_.size()), [&](Index b0, Index b1, int) {
+      for (Index i = b0; i < b1; ++i) p->blocks[static_cast<size_t>(i)] = blocks_[static_cast<size_t>(i)].pack_weights();
+    });
+    p->input = input_.pack();
+    p->final = final_proj_.pack();
+    return p;
+  }
+
   // Messages are built only when a check fails: velocity() runs this every solver step.
   void check_latent(const char* who, const Matrix<T>& z, const Padding& pad, const Matrix<T>& t,
                     const Padding& text_pad) const {
@@ -487,18 +510,20 @@ class FlowTransformer {
     const Index rows = pad.rows(), d = cfg_.d_model, time = pad.time;
     bws.reserve(rows, d, cfg_.mlp_ratio * d, par.threads());
     h.resize(rows, d);
-    const bool packed = cond.packed.size() == blocks_.size();
+    static const FlowPackedWeights<T> kNone;  // Eigen products throughout
+    const FlowPackedWeights<T>& pw = cond.packed ? *cond.packed : kNone;
+    const bool packed = pw.blocks.size() == blocks_.size();
     detail::split_columns(par, d, [&](Index c0, Index nc, int) {
-      input_.forward_columns(z, cond.packed_input, h, c0, nc);
+      input_.forward_columns(z, pw.input, h, c0, nc);
       for (Index b = 0; b < pad.batch; ++b)
         h.block(b * time, c0, time, nc) += pos_.weight().value.block(0, c0, time, nc);
     });
     zero_padding(h, pad);
     for (size_t i = 0; i < blocks_.size(); ++i)
-      blocks_[i].infer(h, pad, mods[i], m0, cond.kv[i], bws, par, packed ? &cond.packed[i] : nullptr, s0);
+      blocks_[i].infer(h, pad, mods[i], m0, cond.kv[i], bws, par, packed ? &pw.blocks[i] : nullptr, s0);
     detail::norm_modulate_rows(par, final_norm_, h, bws.a, time, &mods.back(), m0, 0, d);
     detail::split_columns(par, cfg_.latent_dim, [&](Index c0, Index nc, int) {
-      final_proj_.forward_columns(bws.a, cond.packed_final, out, c0, nc);
+      final_proj_.forward_columns(bws.a, pw.final, out, c0, nc);
     });
     zero_padding(out, pad);
   }
@@ -541,6 +566,18 @@ class FlowTransformer {
   Split split_ = Split::Auto;
   std::size_t step_memo_limit_ = std::size_t(64) << 20;
   Silu<T> act_;  // the SiLU in front of every adaLN (inside AdaLnModulation in the training path)
+  // See pin_weights(). A copy of the network is not pinned: its weights are its own to change.
+  struct Pinned {
+    std::shared_ptr<const FlowPackedWeights<T>> weights;
+    Pinned() = default;
+    Pinned(const Pinned&) {}
+    Pinned(Pinned&&) noexcept = default;
+    Pinned& operator=(const Pinned&) {
+      weights.reset();
+      return *this;
+    }
+    Pinned& operator=(Pinned&&) noexcept = default;
+  } pinned_;
   Linear<T> input_;
   LearnedPositionalEmbedding<T> pos_;
   FlowTimeEmbedding<T> time_;
