@@ -114,11 +114,32 @@ void BM_FlowVelocity(benchmark::State& state) {
   set_flops(state, velocity_flops<Block>(s.cfg, 2, kFrames, kTokens));
 }
 
-// The whole guided 40-step sample as a user gets it: FlowMatching<Solver>::sample with cfg_scale 2.
+// What a sample does once before its steps: the text side of the CFG batch (memory, every block's K/V) and
+// prepare_times for 40 Euler steps (every adaLN output precomputed, the latent-side weights packed).
+template <class Block>
+void BM_FlowPrepare(benchmark::State& state) {
+  Setup<Block> s(static_cast<int>(state.range(0)), 0);
+  state.SetLabel(s.state_label);
+  const Padding text_pad2 = Padding::full(2, kTokens);
+  Matrix<float> text2 = Matrix<float>::Zero(2 * kTokens, 512);
+  text2.topRows(kTokens) = s.text;
+  std::vector<float> times;
+  for (Index i = 0; i < kSteps; ++i) times.push_back(static_cast<float>(i) / static_cast<float>(kSteps));
+  for (auto _ : state) {
+    auto cond = s.model.prepare(text2, text_pad2);
+    s.model.prepare_times(cond, times);
+    benchmark::DoNotOptimize(cond.step_mod.data());
+  }
+}
+
+// The whole guided 40-step sample as a user gets it: FlowMatching<Solver>::sample with cfg_scale 2. Args:
+// threads, split, pinned (1: the weights are pinned, as fcm::Model does at load; 0: every sample packs its
+// own copy, as a network still being trained does).
 template <class Block, class Solver>
 void BM_FlowSample(benchmark::State& state) {
   Setup<Block> s(static_cast<int>(state.range(0)), static_cast<int>(state.range(1)));
-  state.SetLabel(s.state_label);
+  if (state.range(2) != 0) s.model.pin_weights();
+  state.SetLabel(s.state_label + (state.range(2) != 0 ? ", pinned" : ", packing per sample"));
   fcm::FlowMatchingConfig fc;
   fc.steps = kSteps;
   fc.cfg_scale = 2.0;
@@ -234,9 +255,11 @@ using Nova = fcm::NovaBlock<float>;
 // Args: threads, split (0 auto = by samples here, 2 by columns).
 BENCHMARK_TEMPLATE(BM_FlowVelocity, Orbit)->Args({1, 0})->Args({2, 0})->Args({2, 2})->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK_TEMPLATE(BM_FlowVelocity, Nova)->Args({1, 0})->Args({2, 0})->Args({2, 2})->Unit(benchmark::kMillisecond)->UseRealTime();
-BENCHMARK_TEMPLATE(BM_FlowSample, Orbit, fcm::Euler<float>)->Args({1, 0})->Args({2, 0})->Args({2, 2})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
-BENCHMARK_TEMPLATE(BM_FlowSample, Nova, fcm::Euler<float>)->Args({1, 0})->Args({2, 0})->Args({2, 2})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
-BENCHMARK_TEMPLATE(BM_FlowSample, Orbit, fcm::Heun<float>)->Args({1, 0})->Args({2, 0})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
-BENCHMARK_TEMPLATE(BM_FlowSample, Nova, fcm::Heun<float>)->Args({1, 0})->Args({2, 0})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
+BENCHMARK_TEMPLATE(BM_FlowPrepare, Orbit)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK_TEMPLATE(BM_FlowPrepare, Nova)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK_TEMPLATE(BM_FlowSample, Orbit, fcm::Euler<float>)->Args({1, 0, 1})->Args({2, 0, 1})->Args({2, 2, 1})->Args({1, 0, 0})->Args({2, 0, 0})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
+BENCHMARK_TEMPLATE(BM_FlowSample, Nova, fcm::Euler<float>)->Args({1, 0, 1})->Args({2, 0, 1})->Args({2, 2, 1})->Args({1, 0, 0})->Args({2, 0, 0})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
+BENCHMARK_TEMPLATE(BM_FlowSample, Orbit, fcm::Heun<float>)->Args({1, 0, 1})->Args({2, 0, 1})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
+BENCHMARK_TEMPLATE(BM_FlowSample, Nova, fcm::Heun<float>)->Args({1, 0, 1})->Args({2, 0, 1})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
 
 }  // namespace

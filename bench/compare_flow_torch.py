@@ -13,7 +13,8 @@ The torch network is written here from docs/flow.md's equations (tests/parity/ge
 port, but it writes fixtures when imported). It runs the way a torch sampler would: float32 under
 inference_mode, the text memory and every block's cross-attention K/V computed once per sample, the batch
 [conditional; unconditional] evaluated as one batch of 2, v = v_u + s (v_c - v_u). fcm's figures come from
-fcm_bench_flow (Google Benchmark, medians), run here with OMP_NUM_THREADS matching its thread argument."""
+fcm_bench_flow (Google Benchmark), run here with OMP_NUM_THREADS matching its thread argument; its samples are
+the pinned-weight ones (BM_FlowSample's third argument 1), which is what fcm::Model runs."""
 import argparse
 import json
 import math
@@ -192,7 +193,8 @@ def fcm_times(binary, threads, reps, sample_reps):
     """{(block, 'velocity'|'euler'|'heun'): median seconds} from fcm_bench_flow at `threads`."""
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
     out = {}
-    for pattern, r in ((f"BM_FlowVelocity<.*>/{threads}/0/", reps), (f"BM_FlowSample<.*>/{threads}/0/", sample_reps)):
+    # Samples with pinned weights, what fcm::Model runs (bench_flow.cpp's third argument).
+    for pattern, r in ((f"BM_FlowVelocity<.*>/{threads}/0/", reps), (f"BM_FlowSample<.*>/{threads}/0/1/", sample_reps)):
         res = subprocess.run([binary, f"--benchmark_filter={pattern}", "--benchmark_format=json",
                               f"--benchmark_repetitions={r}",
                               f"--benchmark_report_aggregates_only={'true' if r > 1 else 'false'}"],
