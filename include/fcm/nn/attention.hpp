@@ -232,7 +232,10 @@ class MultiHeadAttention {
     detail::gemm_accumulate<Eigen::RowMajor, Eigen::ColMajor>(lq, lk, hd_, q.data() + q0 * q.cols() + h * hd_, q.cols(),
                                                              k.data() + k0 * k.cols() + h * hd_, k.cols(), s.data(),
                                                              lk, T(1) / std::sqrt(T(hd_)));
-    softmax_rows(s, r);
+    r = s.rowwise().maxCoeff();  // the softmax over keys, row by row; r evaluated first: s is overwritten
+    s = (s.array().colwise() - r.array()).exp().matrix();
+    r = s.rowwise().sum();
+    s.array().colwise() /= r.array();
     o.block(q0, h * hd_, lq, hd_).setZero();
     detail::gemm_accumulate<Eigen::RowMajor, Eigen::RowMajor>(lq, hd_, lk, s.data(), lk,
                                                              v.data() + k0 * v.cols() + h * hd_, v.cols(),
@@ -321,31 +324,14 @@ class MultiHeadAttention {
       const Index lq = qpad.length(b), lk = kpad.length(b);
       if (lq == 0 || lk == 0) continue;
       for (Index h = 0; h < heads; ++h) {
-        attend_block(q, k, b * tq, b * tk, lq, lk, h, s, red);
-        o.block(b * tq, h * hd_, lq, hd_).noalias() = s * v.block(b * tk, h * hd_, lk, hd_);
+        // s is empty after a move, so what is kept is exactly [lq, lk]
+        attend_head(q, k, v, b * tq, lq, b * tk, lk, h, o, s, red);
         if (probs) (*probs)[static_cast<size_t>(b * heads + h)] = std::move(s);
       }
     }
     return o;
   }
 
-  // s [lq, lk] = softmax over keys of the scaled scores of head h, queries from row q0, keys from row k0.
-  void attend_block(const Matrix<T>& q, const Matrix<T>& k, Index q0, Index k0, Index lq, Index lk, Index h,
-                    Matrix<T>& s, Eigen::Matrix<T, Eigen::Dynamic, 1>& red) const {
-    const T scale = T(1) / std::sqrt(T(hd_));
-    s.resize(lq, lk);
-    s.noalias() = (scale * q.block(q0, h * hd_, lq, hd_)) * k.block(k0, h * hd_, lk, hd_).transpose();
-    softmax_rows(s, red);
-  }
-
-  // Each row of s (scaled scores) -> its softmax, in place; red [rows] is scratch of exactly that size.
-  template <class S, class R>
-  static void softmax_rows(S& s, R& red) {
-    red = s.rowwise().maxCoeff();  // evaluated first: s is overwritten below
-    s = (s.array().colwise() - red.array()).exp().matrix();
-    red = s.rowwise().sum();
-    s.array().colwise() /= red.array();
-  }
 
   // With P the probabilities and dO the output gradient of one block:
   //   dV = P^T dO,  dP = dO V^T,  dS = P * (dP - rowsum(P * dP)),  dQ = dS K / sqrt(hd),  dK = dS^T Q / sqrt(hd)
