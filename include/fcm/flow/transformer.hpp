@@ -308,9 +308,8 @@ class FlowTransformer {
     for (Index i = 0; i < n; ++i) t.middleRows(i * batch, batch).setConstant(k[static_cast<size_t>(i)]);
     Matrix<T> c = time_.forward(t);
     for (Index i = 0; i < n; ++i) c.middleRows(i * batch, batch) += cond.pooled;
-    cond.step_mod.reserve(blocks_.size() + 1);
-    for (const Block& b : blocks_) cond.step_mod.push_back(b.modulation(c));
-    cond.step_mod.push_back(final_adaln_.forward(c));
+    Matrix<T> silu_c;
+    adaln_outputs(c, silu_c, cond.step_mod);
     cond.step_times = std::move(k);
   }
 
@@ -384,10 +383,7 @@ class FlowTransformer {
     } else {  // the same arithmetic as forward(), into the workspace; SiLU(c) shared by every adaLN
       time_.forward_into(t, ws.time_features, ws.time_hidden, ws.c);
       ws.c += cond.pooled;
-      act_.forward_into(ws.c, ws.silu_c);
-      ws.mod.resize(blocks_.size() + 1);
-      for (size_t i = 0; i < blocks_.size(); ++i) blocks_[i].modulation_into(ws.silu_c, ws.mod[i]);
-      final_adaln_.forward_activated_into(ws.silu_c, ws.mod.back());
+      adaln_outputs(ws.c, ws.silu_c, ws.mod);
     }
 
     out.resize(pad.rows(), cfg_.latent_dim);
@@ -474,6 +470,15 @@ class FlowTransformer {
   FlowTextConditioner<T>& text_conditioner() { return text_; }
 
  private:
+  // c [R, d] (rows of combined conditions) -> mods: every block's adaLN output, then the final layer's, each
+  // [R, chunks*d]; SiLU(c), shared by all of them, into silu_c. Reused buffers: no allocation once sized.
+  void adaln_outputs(const Matrix<T>& c, Matrix<T>& silu_c, std::vector<Matrix<T>>& mods) const {
+    act_.forward_into(c, silu_c);
+    mods.resize(blocks_.size() + 1);
+    for (size_t i = 0; i < blocks_.size(); ++i) blocks_[i].modulation_into(silu_c, mods[i]);
+    final_adaln_.forward_activated_into(silu_c, mods.back());
+  }
+
   std::shared_ptr<const FlowPackedWeights<T>> pack_weights() const {
     auto p = std::make_shared<FlowPackedWeights<T>>();
     p->blocks.resize(blocks_.size());

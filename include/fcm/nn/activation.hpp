@@ -75,7 +75,9 @@ class Silu {
   // Whole-array expressions so Eigen vectorises exp.
   Matrix<T> forward(const Matrix<T>& x, Context* ctx = nullptr) const {
     if (ctx) ctx->x = x;
-    return (x.array() / (T(1) + (-x.array()).exp())).matrix();
+    Matrix<T> y;
+    forward_into(x, y);
+    return y;
   }
   // Inference into a reused buffer (resized only when its shape differs); the same arithmetic as forward().
   void forward_into(const Matrix<T>& x, Matrix<T>& y) const { y = (x.array() / (T(1) + (-x.array()).exp())).matrix(); }
