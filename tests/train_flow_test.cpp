@@ -6,6 +6,7 @@
 #include "fcm/train/config.hpp"
 #include "fcm/train/flow_stage.hpp"
 #include "support/paths.hpp"
+#include "support/tiny_config.hpp"
 
 #include <filesystem>
 #include <memory>
@@ -20,25 +21,8 @@ using namespace fcm::train;
 namespace {
 
 TrainConfig tiny_flow_config() {
-  TrainConfig c;
-  c.seed = 5;
-  c.model.d_model = 16;
-  c.model.layers = 1;
-  c.model.heads = 2;
-  c.model.mlp_hidden = 32;
-  c.model.max_latent_len = 32;
-  c.model.token_dim = 8;
-  c.model.latent_dim = 8;
-  c.model.codebook_size = 32;
-  c.model.scales = {4, 2, 1};
-  c.flow.d_model = 32;
-  c.flow.depth = 2;
-  c.flow.heads = 4;
-  c.flow.mlp_ratio = 2;
+  TrainConfig c = test::tiny_three_stage_config();
   c.flow.max_len = 64;
-  c.flow.text.dim = 16;
-  c.flow.text.layers = 1;
-  c.flow.text.heads = 2;
   c.flow.optim.lr = 2e-3;
   c.flow.optim.warmup_steps = 5;
   c.flow.optim.steps = 150;
