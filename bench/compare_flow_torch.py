@@ -22,10 +22,11 @@ import os
 import statistics
 import subprocess
 import sys
-import time
 
 import torch
 import torch.nn.functional as F
+
+from compare_torch import timeit  # bench/compare_torch.py: warm-up call, then the median of repetitions
 
 D, HEADS, HIDDEN, DEPTH, LATENT, TEXT_DIM, FRAMES, TOKENS, STEPS, CFG = 512, 8, 2048, 15, 256, 512, 49, 32, 40, 2.0
 EPS = 1e-6
@@ -150,21 +151,6 @@ def randomize(net):
             p.copy_(0.05 * torch.randn(p.shape, generator=g))
 
 
-def timeit(fn, repetitions, min_time):
-    fn()
-    runs = []
-    for _ in range(repetitions):
-        n, start = 0, time.perf_counter()
-        while True:
-            fn()
-            n += 1
-            el = time.perf_counter() - start
-            if el >= min_time:
-                break
-        runs.append(el / n)
-    return statistics.median(runs)
-
-
 def torch_times(block, threads, reps, sample_reps):
     """(velocity, sample) median seconds, measured in a child process whose OpenBLAS and OpenMP pools have
     `threads` threads: torch.set_num_threads alone leaves Debian's pthreads OpenBLAS at one thread per core."""
@@ -184,8 +170,8 @@ def torch_worker(block, threads, reps, sample_reps):
     with torch.inference_mode():
         cond = net.prepare(torch.cat([text, torch.zeros_like(text)]))
         z2, t2 = torch.randn(2, FRAMES, LATENT), torch.full((2, 1), 0.5)
-        vel = timeit(lambda: net.velocity(z2, t2, cond), reps, 0.5)
-        smp = timeit(lambda: net.sample(text), sample_reps, 0.0)
+        vel = timeit(lambda: net.velocity(z2, t2, cond), min_time=0.5, repetitions=reps)
+        smp = timeit(lambda: net.sample(text), min_time=0.0, repetitions=sample_reps)
     return vel, smp
 
 
