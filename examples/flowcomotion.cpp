@@ -124,7 +124,7 @@ void require_finite(const Matrix<double>& m, const std::string& what) {
   for (Index r = 0; r < m.rows(); ++r)
     for (Index c = 0; c < m.cols(); ++c)
       if (!std::isfinite(m(r, c)))
-        throw std::invalid_argument(what + " has a non-finite value at row " + std::to_string(r) + ", column " +
+        throw fcm::ShapeError(what + " has a non-finite value at row " + std::to_string(r) + ", column " +
                                     std::to_string(c));
 }
 
@@ -280,8 +280,8 @@ void run_convert(const ConvertArgs& a) {
     Matrix<double> features;
     try {
       features = motion::process_motion(m.values, target).features;
-    } catch (const std::invalid_argument& e) {
-      throw std::invalid_argument(a.in + ": cannot compute features: " + e.what());
+    } catch (const fcm::Error& e) {
+      throw fcm::FormatError(a.in + ": cannot compute features: " + e.what());
     }
     write_features_npy(a.out, features);
   } else {
@@ -609,8 +609,8 @@ void run_reconstruct(const ReconstructArgs& a) {
     for (int j = 0; j < motion::kNumJoints; ++j) target.row(j) = m.values.row(0).segment(3 * j, 3);
     try {
       features = motion::process_motion(m.values, target).features;
-    } catch (const std::invalid_argument& e) {
-      throw std::invalid_argument(a.in + ": cannot compute features: " + e.what());
+    } catch (const fcm::Error& e) {
+      throw fcm::FormatError(a.in + ": cannot compute features: " + e.what());
     }
   }
   Matrix<double> rec;

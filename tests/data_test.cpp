@@ -521,8 +521,8 @@ TEST_CASE("Bandai: file names parse into dataset, content, style and take, and m
   for (const char* bad : {"dataset-2_walk_normal.bvh", "dataset-2_walk_normal_001_x.bvh", "data-2_walk_normal_001.bvh",
                           "dataset-2_Walk_normal_001.bvh", "dataset-2_walk__001.bvh", "dataset-2_walk_normal_00a.bvh",
                           "dataset-2_walk_normal_000.bvh"})
-    CHECK_THROWS_AS(parse_bandai_name(bad), std::invalid_argument);
-  CHECK_THAT(message_of<std::invalid_argument>([] { parse_bandai_name("dataset-2_walk_normal.bvh"); }),
+    CHECK_THROWS_AS(parse_bandai_name(bad), fcm::FormatError);
+  CHECK_THAT(message_of<fcm::FormatError>([] { parse_bandai_name("dataset-2_walk_normal.bvh"); }),
              Contains("dataset-2_walk_normal.bvh") && Contains("<dataset>_<content>_<style>_<take>"));
 }
 
@@ -554,8 +554,8 @@ TEST_CASE("Bandai captions: every content and style label of every real file and
       CHECK(find_style_phrasing(label) != nullptr);
     }
   }
-  CHECK_THROWS_AS(gen("x", "moonwalk", "normal", 0), std::invalid_argument);
-  CHECK_THROWS_AS(gen("x", "walk", "sleepy", 0), std::invalid_argument);
+  CHECK_THROWS_AS(gen("x", "moonwalk", "normal", 0), fcm::ConfigError);
+  CHECK_THROWS_AS(gen("x", "walk", "sleepy", 0), fcm::ConfigError);
 }
 
 TEST_CASE("Bandai captions vary: every action phrasing, several style phrasings and forms, and the right side", "[data][bandai][captions]") {
@@ -676,7 +676,7 @@ TEST_CASE("Bandai split: deterministic, order-independent, and every content wit
   const auto s8 = bandai_split(eights);
   CHECK(std::count(s8.begin(), s8.end(), Split::train) == 1);
   CHECK(bandai_subset(clips, Split::test).size() == static_cast<size_t>(std::count(split.begin(), split.end(), Split::test)));
-  CHECK_THROWS_AS(bandai_split({eights[0], eights[0]}), std::invalid_argument);
+  CHECK_THROWS_AS(bandai_split({eights[0], eights[0]}), fcm::ConfigError);
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -820,5 +820,5 @@ TEST_CASE("BandaiDataset: features computed once per clip through the cache, cap
   CHECK(samples == 4);
 
   std::vector<BandaiClip> unknown = {parse_bandai_name(t / "dataset-3_moonwalk_normal_001.bvh")};
-  CHECK_THAT(message_of<std::invalid_argument>([&] { BandaiDataset d(unknown, cache.as_processor()); }), Contains("moonwalk"));
+  CHECK_THAT(message_of<fcm::ConfigError>([&] { BandaiDataset d(unknown, cache.as_processor()); }), Contains("moonwalk"));
 }

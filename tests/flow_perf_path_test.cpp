@@ -384,7 +384,7 @@ TEST_CASE("ForkJoin covers every index exactly once and rethrows a task's except
                     }),
                     std::runtime_error);
   }
-  CHECK_THROWS_AS(fcm::ForkJoin(0), std::invalid_argument);
+  CHECK_THROWS_AS(fcm::ForkJoin(0), fcm::ConfigError);
 }
 
 // ---- no heap allocation in the solver loop -----------------------------------------------------------

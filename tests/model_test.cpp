@@ -189,13 +189,13 @@ TEST_CASE("Model batch generation matches one-by-one generation with the same se
 
 TEST_CASE("Model rejects empty text and lengths outside its range, naming value and range", "[model]") {
   const PaperOrbit m = PaperOrbit::load(shared_run().dir);
-  CHECK_THROWS_AS(m.generate("", 40, 0), std::invalid_argument);
+  CHECK_THROWS_AS(m.generate("", 40, 0), fcm::ConfigError);
   CHECK_THAT(message_of([&] { m.generate("", 40, 0); }), Catch::Contains("text is empty"));
   CHECK_THAT(message_of([&] { m.generate("!!", 40, 0); }), Catch::Contains("has no word"));
-  CHECK_THROWS_AS(m.generate("a person walks", 3, 0), std::invalid_argument);
+  CHECK_THROWS_AS(m.generate("a person walks", 3, 0), fcm::ConfigError);
   CHECK_THAT(message_of([&] { m.generate("a person walks", 3, 0); }), Catch::Contains("frames = 3") && Catch::Contains("[4, 96]"));
   CHECK_THAT(message_of([&] { m.generate("a person walks", 97, 0); }), Catch::Contains("frames = 97") && Catch::Contains("[4, 96]"));
-  CHECK_THROWS_AS(m.generate_batch({}), std::invalid_argument);
+  CHECK_THROWS_AS(m.generate_batch({}), fcm::ConfigError);
   GenerateOptions o;
   o.steps = -2;
   CHECK_THAT(message_of([&] { m.generate("a person walks", 40, 0, o); }), Catch::Contains("steps"));
@@ -252,7 +252,7 @@ TEST_CASE("Model load reports a missing or corrupt run directory by the file at 
 
   // The wrong type for the directory: representation, block, objective.
   const fs::path ok = shared_run().dir;
-  CHECK_THROWS_AS(LatentOnlyOrbit::load(ok), std::invalid_argument);
+  CHECK_THROWS_AS(LatentOnlyOrbit::load(ok), fcm::ConfigError);
   CHECK_THAT(message_of([&] { LatentOnlyOrbit::load(ok); }), Catch::Contains("'hybrid'") && Catch::Contains("'latent'"));
   CHECK_THAT(message_of([&] { PaperNova::load(ok); }), Catch::Contains("'orbit'") && Catch::Contains("'nova'"));
   CHECK_THAT(message_of([&] { DiffusionOrbit::load(ok); }), Catch::Contains("objective"));
@@ -281,7 +281,7 @@ TEST_CASE("Model prefers stage 2 and loads Nova, token-only and diffusion runs t
   const Generated g1 = dm.generate("a person walks", 16, 2), g2 = dm.generate("a person walks", 16, 2);
   CHECK(g1.features.allFinite());
   CHECK(g1.features == g2.features);
-  CHECK_THROWS_AS(PaperOrbit::load(tmp / "diffusion"), std::invalid_argument);
+  CHECK_THROWS_AS(PaperOrbit::load(tmp / "diffusion"), fcm::ConfigError);
 }
 
 TEST_CASE("AnyModel picks the type from the run and the solver name", "[model]") {
@@ -462,5 +462,5 @@ TEST_CASE("prompt suite evaluation scores a generator per attribute", "[eval][pr
   const eval::PromptReport r = eval::evaluate_prompts(model, small, opt);
   CHECK(r.total() == 4);
   CHECK(r.outcomes[1].seed == 1);
-  CHECK_THROWS_AS(eval::evaluate_prompt_suite(real, {{"x", eval::PromptAttribute::Hand, "up", 40}}, opt), std::invalid_argument);
+  CHECK_THROWS_AS(eval::evaluate_prompt_suite(real, {{"x", eval::PromptAttribute::Hand, "up", 40}}, opt), fcm::ConfigError);
 }

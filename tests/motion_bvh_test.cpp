@@ -392,7 +392,7 @@ TEST_CASE("BVH writer round-trips exactly, formats fixed decimals, and writes at
   CHECK_THROWS_WITH(write_bvh(out, bad), Contains("motion must be [frames, 9]"));
   bad = b;
   bad.joints[0].name = "two  spaces";
-  CHECK_THROWS_AS(write_bvh(out, bad), std::invalid_argument);
+  CHECK_THROWS_AS(write_bvh(out, bad), fcm::ShapeError);
   CHECK(read_bvh(out).motion == b.motion);
   CHECK(dir.entry_count() == 1);
   CHECK_THROWS_AS(write_bvh(dir / "no-such-dir" / "x.bvh", b), fcm::IoError);
@@ -404,7 +404,7 @@ TEST_CASE("Frame rates and resampling follow bvh_to_smpl22.py", "[bvh]") {
   CHECK(source_fps(0.008333) == Approx(120.0048).epsilon(1e-6));  // outside the script's 1e-3 ...
   CHECK(source_fps(0.008333, 0.01) == 120.0);                      // ... inside the cmu preset's 0.01
   CHECK(source_fps(0.05) == 20.0);
-  CHECK_THROWS_AS(source_fps(0.0), std::invalid_argument);
+  CHECK_THROWS_AS(source_fps(0.0), fcm::ConfigError);
 
   Matrix<double> x(7, 2);
   for (Index f = 0; f < 7; ++f) x.row(f) << static_cast<double>(f * f), static_cast<double>(-f);
@@ -424,7 +424,7 @@ TEST_CASE("Frame rates and resampling follow bvh_to_smpl22.py", "[bvh]") {
   REQUIRE(up.rows() == 13);
   CHECK(up(1, 0) == 0.5);
   CHECK(up(12, 0) == 36);
-  CHECK_THROWS_AS(resample_linear(x, 0, 20), std::invalid_argument);
+  CHECK_THROWS_AS(resample_linear(x, 0, 20), fcm::ConfigError);
 }
 
 TEST_CASE("Bandai BVH -> SMPL-22 with the bandai preset reproduces the golden <clip>.joints.npy", "[bvh][golden]") {
@@ -683,8 +683,8 @@ TEST_CASE("Export rejects bad input and writes nothing", "[bvh][export]") {
   CHECK_THROWS_WITH(smpl22_to_bvh(j, bad), Contains("joint_order: expected a permutation of \"XYZ\", got \"XXY\""));
   bad = ExportOptions{};
   bad.fps = 0;
-  CHECK_THROWS_AS(smpl22_to_bvh(j, bad), std::invalid_argument);
-  CHECK_THROWS_AS(write_smpl22_bvh(dir / "x.bvh", nan), std::invalid_argument);
+  CHECK_THROWS_AS(smpl22_to_bvh(j, bad), fcm::ConfigError);
+  CHECK_THROWS_AS(write_smpl22_bvh(dir / "x.bvh", nan), fcm::ShapeError);
   CHECK(dir.entry_count() == 0);
   write_smpl22_bvh(dir / "x.bvh", j);
   CHECK(read_bvh(dir / "x.bvh").frames() == 5);

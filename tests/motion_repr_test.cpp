@@ -347,7 +347,7 @@ TEST_CASE("Normalizer round-trips with HumanML3D's Mean/Std and names the file o
   CHECK(b.stddev()(4) == norm.stddev()(4));
   CHECK(b.stddev()(258) == norm.stddev()(258));
   CHECK(b.mean() == norm.mean());
-  CHECK_THROWS_AS(norm.with_feature_bias(0.0), std::invalid_argument);
+  CHECK_THROWS_AS(norm.with_feature_bias(0.0), fcm::ConfigError);
   CHECK_THROWS_WITH(fm::Normalizer(fcm::RowVector<double>::Zero(10), fcm::RowVector<double>::Ones(10)).with_feature_bias(5.0),
                     Catch::Contains("with_feature_bias") && Catch::Contains("263"));
 
@@ -381,9 +381,9 @@ TEST_CASE("Normalizer round-trips with HumanML3D's Mean/Std and names the file o
   CHECK_THROWS_AS(fm::Normalizer::load(dir / "Mean.npy", tmp / "missing.npy"), std::exception);
   std::filesystem::remove_all(tmp);
 
-  // In-memory statistics: the same rules, as invalid_argument / ShapeError naming the index.
+  // In-memory statistics: the same rules, as ShapeError naming the index.
   using fcm::RowVector;
-  CHECK_THROWS_AS(fm::Normalizer(RowVector<double>::Zero(3), RowVector<double>::Zero(3)), std::invalid_argument);
+  CHECK_THROWS_AS(fm::Normalizer(RowVector<double>::Zero(3), RowVector<double>::Zero(3)), fcm::ShapeError);
   CHECK_THROWS_WITH(fm::Normalizer(RowVector<double>::Zero(3), RowVector<double>::Zero(3)), Catch::Contains("std[0]"));
   const RowVector<double> inf_std = RowVector<double>::Constant(3, std::numeric_limits<double>::infinity());
   CHECK_THROWS_WITH(fm::Normalizer(RowVector<double>::Zero(3), inf_std), Catch::Contains("std[0]"));

@@ -290,5 +290,5 @@ TEST_CASE("Kinematic loss rejects bad arguments", "[repr][kinematic]") {
   CHECK_THROWS_WITH(KinematicLoss<double>(bad, random_normalizer(82)), Catch::Contains("jerk"));
   bad = KinematicLossConfig::stage1();
   bad.smooth_l1_beta = -1;
-  CHECK_THROWS_AS(KinematicLoss<double>(bad, random_normalizer(82)), std::invalid_argument);
+  CHECK_THROWS_AS(KinematicLoss<double>(bad, random_normalizer(82)), fcm::ConfigError);
 }

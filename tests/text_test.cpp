@@ -106,9 +106,9 @@ TEST_CASE("Vocabulary min_count and max_words drop rare words to unk", "[text]")
   CHECK(Vocabulary::build(captions, {2, 0, 64}).tokens() == Words{"<pad>", "<unk>", "<bos>", "a", "b"});
   CHECK(Vocabulary::build(captions, {1, 1, 64}).tokens() == Words{"<pad>", "<unk>", "<bos>", "a"});
   CHECK(Vocabulary::build(captions, {2, 0, 64}).encode("c a") == std::vector<Index>{Vocabulary::bos_id, Vocabulary::unk_id, 3});
-  CHECK_THROWS_AS(Vocabulary::build(captions, {0, 0, 64}), std::invalid_argument);
-  CHECK_THROWS_AS(Vocabulary::build(captions, {1, -1, 64}), std::invalid_argument);
-  CHECK_THROWS_AS(Vocabulary::build(captions, {1, 0, 1}), std::invalid_argument);
+  CHECK_THROWS_AS(Vocabulary::build(captions, {0, 0, 64}), fcm::ConfigError);
+  CHECK_THROWS_AS(Vocabulary::build(captions, {1, -1, 64}), fcm::ConfigError);
+  CHECK_THROWS_AS(Vocabulary::build(captions, {1, 0, 1}), fcm::ConfigError);
 }
 
 TEST_CASE("Vocabulary encodes bos then words, case-insensitive, unknown words as unk", "[text]") {
@@ -129,7 +129,7 @@ TEST_CASE("Vocabulary rejects a caption without words, naming it", "[text]") {
   CHECK_THROWS_WITH(v.encode(""), Catch::Contains("has no word"));
   CHECK_THROWS_WITH(v.encode("?!"), Catch::Contains("'?!'"));
   CHECK_THROWS_WITH(v.batch({"a person", "--"}), Catch::Contains("caption 1 of the batch"));
-  CHECK_THROWS_AS(v.batch({}), std::invalid_argument);
+  CHECK_THROWS_AS(v.batch({}), fcm::ConfigError);
 }
 
 TEST_CASE("Vocabulary batch pads with pad ids to the longest caption or a fixed time", "[text]") {
@@ -150,9 +150,9 @@ TEST_CASE("Vocabulary batch pads with pad ids to the longest caption or a fixed 
 TEST_CASE("Vocabulary constructor rejects words the tokenizer cannot produce and duplicates", "[text]") {
   CHECK_NOTHROW(Vocabulary(Words{"a", "someone's", "caf\xC3\xA9"}));
   CHECK_THROWS_WITH(Vocabulary(Words{"Hello"}), Catch::Contains("'Hello'"));
-  CHECK_THROWS_AS(Vocabulary(Words{"two words"}), std::invalid_argument);
-  CHECK_THROWS_AS(Vocabulary(Words{""}), std::invalid_argument);
-  CHECK_THROWS_AS(Vocabulary(Words{"<unk>"}), std::invalid_argument);
+  CHECK_THROWS_AS(Vocabulary(Words{"two words"}), fcm::ConfigError);
+  CHECK_THROWS_AS(Vocabulary(Words{""}), fcm::ConfigError);
+  CHECK_THROWS_AS(Vocabulary(Words{"<unk>"}), fcm::ConfigError);
   CHECK_THROWS_WITH(Vocabulary(Words{"a", "a"}), Catch::Contains("twice"));
 }
 

@@ -27,6 +27,7 @@
 // Same seed, inputs, options and thread count: bit-identical output.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/flow/blocks.hpp"
 #include "fcm/flow/diffusion.hpp"
@@ -50,7 +51,6 @@
 #include <functional>
 #include <memory>
 #include <optional>
-#include <stdexcept>
 #include <string>
 #include <type_traits>
 #include <utility>
@@ -187,8 +187,8 @@ class Model {
   // A run directory written by `flowcomotion train` (stages 1, optionally 2, and 3):
   //   config.json, Mean.npy, Std.npy, stage2/model.safetensors (else stage1/), stage3/{model.safetensors,
   //   vocabulary.json, config.json}
-  // Throws IoError for a missing directory or file, FormatError / std::invalid_argument (from the readers)
-  // for a corrupt one, std::invalid_argument when the run's representation, block or training objective
+  // Throws IoError for a missing directory or file, FormatError / ConfigError (from the readers) for a
+  // corrupt one, ConfigError when the run's representation, block or training objective
   // is not this type's; every message names the file.
   static Model load(const std::filesystem::path& dir) {
     namespace fs = std::filesystem;
@@ -202,7 +202,7 @@ class Model {
     const train::TrainConfig cfg = train::load_config(s3 / "config.json");
     const auto kind = model_detail::representation_kind<R>();
     if (recorded.representation != kind)
-      throw std::invalid_argument("model directory '" + dir.string() + "': config.json records representation '" +
+      throw ConfigError("model directory '" + dir.string() + "': config.json records representation '" +
                                   train::to_string(recorded.representation) + "', this model type is '" +
                                   train::to_string(kind) + "'");
     if (train::to_json(recorded)["model"] != train::to_json(cfg)["model"] || cfg.representation != kind)
@@ -213,7 +213,7 @@ class Model {
                         std::to_string(cfg.data.feat_bias) + ", config.json " + std::to_string(recorded.data.feat_bias) +
                         " (stage 3's latents came from differently normalised features)");
     if (cfg.flow.block != model_detail::block_kind<Block>())
-      throw std::invalid_argument("model directory '" + dir.string() + "': stage3/config.json records flow.block '" +
+      throw ConfigError("model directory '" + dir.string() + "': stage3/config.json records flow.block '" +
                                   train::to_string(cfg.flow.block) + "', this model type is '" +
                                   train::to_string(model_detail::block_kind<Block>()) + "'");
 
@@ -245,7 +245,7 @@ class Model {
     const auto obj = meta.find("objective");
     const std::string objective = obj == meta.end() ? "flow_matching" : obj->second;
     if (objective != Traits::objective)
-      throw std::invalid_argument("model directory '" + dir.string() + "': stage3/model.safetensors was trained with " +
+      throw ConfigError("model directory '" + dir.string() + "': stage3/model.safetensors was trained with " +
                                   objective + ", this model type samples with " + Traits::name() +
                                   " (its metadata \"objective\" must be \"" + Traits::objective + "\")");
     m.head_->network().pin_weights();  // loaded for inference: one packed copy for every sample
@@ -262,14 +262,14 @@ class Model {
 
   // All requests as one padded batch (text, sampling and decoding each run once for the whole batch).
   std::vector<Generated> generate_batch(const std::vector<Request>& requests, const Options& opt = {}) const {
-    if (requests.empty()) throw std::invalid_argument("Model::generate_batch: no requests");
+    if (requests.empty()) throw ConfigError("Model::generate_batch: no requests");
     for (const Request& r : requests) check_request(r);
     const int steps = opt.steps == 0 ? static_cast<int>(cfg_.flow.sample_steps) : opt.steps;
-    if (steps < 1) throw std::invalid_argument("Model::generate: steps must be >= 1 (0 = the run's " +
+    if (steps < 1) throw ConfigError("Model::generate: steps must be >= 1 (0 = the run's " +
                                                std::to_string(cfg_.flow.sample_steps) + "), got " + std::to_string(opt.steps));
     const double scale = opt.cfg_scale.value_or(cfg_.flow.cfg_scale);
     if (!(std::isfinite(scale) && scale >= 0))
-      throw std::invalid_argument("Model::generate: cfg_scale must be finite and >= 0, got " + std::to_string(scale));
+      throw ConfigError("Model::generate: cfg_scale must be finite and >= 0, got " + std::to_string(scale));
     Generator gen = Traits::make(cfg_.flow, steps, scale);
 
     const Index B = static_cast<Index>(requests.size());
@@ -346,11 +346,11 @@ class Model {
   Model() = default;
 
   void check_request(const Request& r) const {
-    if (r.text.empty()) throw std::invalid_argument("text is empty (expected a caption such as \"a person walks forward\")");
+    if (r.text.empty()) throw ConfigError("text is empty (expected a caption such as \"a person walks forward\")");
     if (text::tokenize_caption(r.text).empty())
-      throw std::invalid_argument("text '" + r.text + "' has no word (expected a caption such as \"a person walks forward\")");
+      throw ConfigError("text '" + r.text + "' has no word (expected a caption such as \"a person walks forward\")");
     if (r.frames < min_frames() || r.frames > max_frames())
-      throw std::invalid_argument("frames = " + std::to_string(r.frames) + " is outside the model's range [" +
+      throw ConfigError("frames = " + std::to_string(r.frames) + " is outside the model's range [" +
                                   std::to_string(min_frames()) + ", " + std::to_string(max_frames()) + "] (" +
                                   seconds(min_frames()) + " to " + seconds(max_frames()) + " s at 20 fps)");
   }
@@ -397,7 +397,7 @@ class AnyModel {
   // solver: "euler" | "heun" | "midpoint" | "rk4", or "" for the run's flow.solver.
   static AnyModel load(const std::filesystem::path& dir, const std::string& solver = "") {
     if (!solver.empty() && std::find(solvers().begin(), solvers().end(), solver) == solvers().end())
-      throw std::invalid_argument("solver '" + solver + "' (expected euler, heun, midpoint or rk4)");
+      throw ConfigError("solver '" + solver + "' (expected euler, heun, midpoint or rk4)");
     std::error_code ec;
     if (!std::filesystem::is_directory(dir, ec))
       throw IoError("model directory '" + dir.string() + "': not a directory");

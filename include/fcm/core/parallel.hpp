@@ -9,6 +9,7 @@
 // with Eigen's own OpenMP threading off for the duration).
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <algorithm>
@@ -122,7 +123,7 @@ class WorkerPool {
 class ForkJoin {
  public:
   explicit ForkJoin(int threads = 1) : threads_(threads) {
-    if (threads < 1) throw std::invalid_argument("ForkJoin: threads must be >= 1, got " + std::to_string(threads));
+    if (threads < 1) throw ConfigError("ForkJoin: threads must be >= 1, got " + std::to_string(threads));
   }
 
   int threads() const { return threads_; }

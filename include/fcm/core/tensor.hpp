@@ -4,10 +4,11 @@
 // B*T rows: row b*T + t holds position t of sample b. Which rows are real is told by a `Padding`.
 #pragma once
 
+#include "fcm/core/error.hpp"
+
 #include <Eigen/Core>
 
 #include <cstdint>
-#include <stdexcept>
 #include <string>
 #include <string_view>
 #include <vector>
@@ -20,11 +21,6 @@ template <class T>
 using Matrix = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 template <class T>
 using RowVector = Eigen::Matrix<T, 1, Eigen::Dynamic, Eigen::RowMajor>;
-
-// Thrown for every violated shape or value contract, so callers can tell misuse from I/O failure.
-struct ShapeError : std::invalid_argument {
-  using std::invalid_argument::invalid_argument;
-};
 
 // Appends instead of chaining operator+ on temporaries, which trips GCC 12's -Wrestrict false positive.
 inline std::string shape_string(Index rows, Index cols) {

@@ -20,6 +20,7 @@
 // clip names (not on their order), and adding takes to a group can change only that group's rule-2 pick.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/data/captions.hpp"
 #include "fcm/data/hash.hpp"
 #include "fcm/data/humanml3d.hpp"
@@ -35,7 +36,6 @@
 #include <functional>
 #include <map>
 #include <set>
-#include <stdexcept>
 #include <string>
 #include <string_view>
 #include <tuple>
@@ -60,13 +60,13 @@ inline bool is_label(std::string_view s) {
 }
 
 [[noreturn]] inline void bandai_name_error(const std::filesystem::path& file, const std::string& why) {
-  throw std::invalid_argument("Bandai clip name '" + file.filename().string() + "': " + why +
+  throw FormatError("Bandai clip name '" + file.filename().string() + "': " + why +
                               " (expected <dataset>_<content>_<style>_<take>, e.g. dataset-2_walk-turn-left_normal_001.bvh)");
 }
 
 }  // namespace detail
 
-// Throws std::invalid_argument naming the file and the expected form.
+// Throws FormatError naming the file and the expected form.
 inline BandaiClip parse_bandai_name(const std::filesystem::path& file) {
   BandaiClip c;
   c.path = file;
@@ -125,12 +125,12 @@ struct BandaiSplitConfig {
 
 // The split of each clip, in the order given (rules in the module comment).
 inline std::vector<Split> bandai_split(const std::vector<BandaiClip>& clips, const BandaiSplitConfig& cfg = {}) {
-  if (cfg.test_take_every < 1) throw std::invalid_argument("bandai_split: test_take_every must be >= 1");
+  if (cfg.test_take_every < 1) throw ConfigError("bandai_split: test_take_every must be >= 1");
   std::vector<Split> out(clips.size(), Split::train);
   std::map<std::string, std::vector<size_t>> groups;
   std::set<std::string> stems;
   for (size_t i = 0; i < clips.size(); ++i) {
-    if (!stems.insert(clips[i].stem).second) throw std::invalid_argument("bandai_split: clip '" + clips[i].stem + "' is listed twice");
+    if (!stems.insert(clips[i].stem).second) throw ConfigError("bandai_split: clip '" + clips[i].stem + "' is listed twice");
     groups[clips[i].dataset + "_" + clips[i].content].push_back(i);
   }
   for (auto& [key, members] : groups) {
@@ -179,11 +179,11 @@ class BandaiDataset {
   BandaiDataset(const std::vector<BandaiClip>& clips, const Features& features, BandaiDatasetConfig cfg = {})
       : cfg_(cfg), captions_(cfg.caption_seed) {
     namespace rv = ranges::views;
-    if (!features) throw std::invalid_argument("BandaiDataset: no feature function");
-    if (cfg_.caption_variants < 1) throw std::invalid_argument("BandaiDataset: caption_variants must be >= 1");
+    if (!features) throw ConfigError("BandaiDataset: no feature function");
+    if (cfg_.caption_variants < 1) throw ConfigError("BandaiDataset: caption_variants must be >= 1");
     for (const BandaiClip& c : clips) {
-      if (!find_content_phrasing(c.content)) throw std::invalid_argument("BandaiDataset: clip '" + c.stem + "': no phrasing for content '" + c.content + "'");
-      if (!find_style_phrasing(c.style)) throw std::invalid_argument("BandaiDataset: clip '" + c.stem + "': no phrasing for style '" + c.style + "'");
+      if (!find_content_phrasing(c.content)) throw ConfigError("BandaiDataset: clip '" + c.stem + "': no phrasing for content '" + c.content + "'");
+      if (!find_style_phrasing(c.style)) throw ConfigError("BandaiDataset: clip '" + c.stem + "': no phrasing for style '" + c.style + "'");
     }
     // cache1: filter reads each element twice, and the transform must run the processing once.
     auto loaded = clips | rv::transform([&](const BandaiClip& c) { return Item{c, features(c.path)}; }) | rv::cache1 |

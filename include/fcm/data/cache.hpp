@@ -15,6 +15,7 @@
 // truncated by something else) is recomputed and replaced.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/data/hash.hpp"
 #include "fcm/io/atomic_file.hpp"
@@ -53,8 +54,8 @@ class FeatureCache {
   };
 
   FeatureCache(FeatureCacheConfig cfg, Processor process) : cfg_(std::move(cfg)), process_(std::move(process)) {
-    if (cfg_.dir.empty()) throw std::invalid_argument("FeatureCache: the cache directory is empty");
-    if (!process_) throw std::invalid_argument("FeatureCache: no processing function");
+    if (cfg_.dir.empty()) throw ConfigError("FeatureCache: the cache directory is empty");
+    if (!process_) throw ConfigError("FeatureCache: no processing function");
     std::error_code ec;
     std::filesystem::create_directories(cfg_.dir, ec);
     if (ec) throw IoError("FeatureCache: cannot create directory '" + cfg_.dir.string() + "': " + ec.message());

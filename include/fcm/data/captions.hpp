@@ -24,11 +24,11 @@
 // period, like most HumanML3D captions.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/data/hash.hpp"
 
 #include <cstdint>
-#include <stdexcept>
 #include <string>
 #include <string_view>
 #include <vector>
@@ -207,12 +207,12 @@ const typename V::value_type& pick(const V& v, Rng& rng) {
 
 }  // namespace detail
 
-// One caption from the rng's next draws. Throws std::invalid_argument for a label without phrasing.
+// One caption from the rng's next draws. Throws ConfigError for a label without phrasing.
 inline CaptionParts compose_caption(std::string_view content, std::string_view style, Rng& rng) {
   const ContentPhrasing* c = find_content_phrasing(content);
-  if (!c) throw std::invalid_argument("captions: no phrasing for content label '" + std::string(content) + "'");
+  if (!c) throw ConfigError("captions: no phrasing for content label '" + std::string(content) + "'");
   const StylePhrasing* s = find_style_phrasing(style);
-  if (!s) throw std::invalid_argument("captions: no phrasing for style label '" + std::string(style) + "'");
+  if (!s) throw ConfigError("captions: no phrasing for style label '" + std::string(style) + "'");
 
   // Neutral styles are mostly plain; the others always say their style, in one of four ways.
   static constexpr CaptionForm neutral_forms[] = {CaptionForm::plain, CaptionForm::plain, CaptionForm::plain,

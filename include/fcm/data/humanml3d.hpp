@@ -31,6 +31,7 @@
 // fcm::Rng's, so the draws follow the same distribution, not Python's exact numbers.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/data/hash.hpp"
@@ -230,7 +231,7 @@ class HumanML3DDataset {
   HumanML3DDataset(const std::filesystem::path& root, std::string_view split, HumanML3DConfig cfg = {})
       : root_(root), cfg_(std::move(cfg)) {
     if (cfg_.dim <= 0 || cfg_.fps <= 0.0 || cfg_.min_length < 1 || cfg_.max_length <= cfg_.min_length)
-      throw std::invalid_argument("HumanML3DDataset: need dim > 0, fps > 0 and 1 <= min_length < max_length");
+      throw ConfigError("HumanML3DDataset: need dim > 0, fps > 0 and 1 <= min_length < max_length");
     const std::filesystem::path split_path = root_ / (std::string(split) + ".txt");
     if (!std::filesystem::is_regular_file(split_path))
       throw IoError("HumanML3DDataset: split file '" + split_path.string() + "' does not exist");
@@ -360,7 +361,7 @@ struct EvaluatorText {
 };
 
 inline EvaluatorText evaluator_tokens(const std::vector<Token>& tokens, Index max_text_len = 20) {
-  if (max_text_len < 1) throw std::invalid_argument("evaluator_tokens: max_text_len must be >= 1");
+  if (max_text_len < 1) throw ConfigError("evaluator_tokens: max_text_len must be >= 1");
   EvaluatorText out;
   out.tokens.push_back({"sos", "OTHER"});
   const size_t n = std::min(tokens.size(), static_cast<size_t>(max_text_len));
@@ -390,7 +391,7 @@ struct Crop {
 
 // The original's policy (module comment). A source shorter than one unit is taken whole.
 inline Crop choose_crop(Index length, const CropConfig& cfg, Rng& rng) {
-  if (length < 0 || cfg.unit_length < 1 || cfg.max_length < 1) throw std::invalid_argument("choose_crop: need length >= 0, unit_length >= 1, max_length >= 1");
+  if (length < 0 || cfg.unit_length < 1 || cfg.max_length < 1) throw ConfigError("choose_crop: need length >= 0, unit_length >= 1, max_length >= 1");
   const Index unit = cfg.unit_length;
   bool twice = false;
   if (cfg.random && unit < 10) twice = rng.below(3) == 2;  // np.random.choice(['single', 'single', 'double'])
@@ -431,8 +432,8 @@ class Batcher {
   // representation's (fcm::motion::Normalizer, e.g. load(Mean.npy, Std.npy).with_feature_bias(5)).
   Batcher(const Source& source, BatchConfig cfg, const motion::Normalizer* normalizer = nullptr)
       : src_(source), cfg_(std::move(cfg)), norm_(normalizer) {
-    if (cfg_.batch_size < 1) throw std::invalid_argument("Batcher: batch_size must be >= 1");
-    if (cfg_.bucket_width < 0) throw std::invalid_argument("Batcher: bucket_width must be >= 0");
+    if (cfg_.batch_size < 1) throw ConfigError("Batcher: batch_size must be >= 1");
+    if (cfg_.bucket_width < 0) throw ConfigError("Batcher: bucket_width must be >= 0");
     if (norm_ && norm_->dim() != src_.dim())
       throw ShapeError("Batcher: normalizer has " + std::to_string(norm_->dim()) + " dimensions, the source " + std::to_string(src_.dim()));
   }
@@ -481,7 +482,7 @@ class Batcher {
 
   // Crops, normalises and pads the given samples; per sample the rng draws the crop, then the caption.
   Batch make(const std::vector<size_t>& indices, Rng& rng) const {
-    if (indices.empty()) throw std::invalid_argument("Batcher::make: no samples");
+    if (indices.empty()) throw ConfigError("Batcher::make: no samples");
     Batch out;
     out.indices = indices;
     Index T = 0;

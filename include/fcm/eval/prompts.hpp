@@ -17,6 +17,7 @@
 // Joints are SMPL-22 [T, 66] (x, y, z per joint, metres, 20 fps); 20 = left wrist, 21 = right wrist.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/motion/skeleton.hpp"
 
@@ -154,7 +155,7 @@ inline PromptAttribute parse_prompt_attribute(const std::string& s) {
   if (s == "turn") return PromptAttribute::Turn;
   if (s == "hand") return PromptAttribute::Hand;
   if (s == "direction") return PromptAttribute::Direction;
-  throw std::invalid_argument("prompt attribute '" + s + "' (expected turn, hand or direction)");
+  throw ConfigError("prompt attribute '" + s + "' (expected turn, hand or direction)");
 }
 
 // The classes each attribute can take.
@@ -232,14 +233,14 @@ inline PromptSuite default_prompt_suite() {
 }
 
 inline void validate(const PromptSuite& suite) {
-  if (suite.empty()) throw std::invalid_argument("prompt suite: no cases");
+  if (suite.empty()) throw ConfigError("prompt suite: no cases");
   for (size_t i = 0; i < suite.size(); ++i) {
     const PromptCase& c = suite[i];
     const auto classes = prompt_classes(c.attribute);
     if (std::find(classes.begin(), classes.end(), c.expected) == classes.end())
-      throw std::invalid_argument("prompt suite case " + std::to_string(i) + " ('" + c.prompt + "'): expected class '" +
+      throw ConfigError("prompt suite case " + std::to_string(i) + " ('" + c.prompt + "'): expected class '" +
                                   c.expected + "' is not a class of attribute " + to_string(c.attribute));
-    if (c.prompt.empty()) throw std::invalid_argument("prompt suite case " + std::to_string(i) + ": empty prompt");
+    if (c.prompt.empty()) throw ConfigError("prompt suite case " + std::to_string(i) + ": empty prompt");
   }
 }
 
@@ -279,7 +280,7 @@ struct PromptEvalOptions {
 template <class JointsOf>
 PromptReport evaluate_prompt_suite(JointsOf&& joints_of, const PromptSuite& suite, const PromptEvalOptions& opt = {}) {
   validate(suite);
-  if (opt.seeds < 1) throw std::invalid_argument("evaluate_prompt_suite: seeds must be >= 1, got " + std::to_string(opt.seeds));
+  if (opt.seeds < 1) throw ConfigError("evaluate_prompt_suite: seeds must be >= 1, got " + std::to_string(opt.seeds));
   PromptReport rep;
   std::map<PromptAttribute, size_t> slot;
   std::vector<std::uint64_t> seeds;

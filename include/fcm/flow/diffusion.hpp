@@ -10,11 +10,11 @@
 // integer step k that DDPM's sinusoidal embedding expects.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/flow/flow_matching.hpp"
 
 #include <algorithm>
 #include <cmath>
-#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -147,7 +147,7 @@ class Diffusion {
     pad.check_rows("Diffusion::sample x", x.rows());
     const bool stochastic = cfg_.sampler == DiffusionSampler::Ddpm || cfg_.eta > 0.0;
     if (stochastic && rng == nullptr)
-      throw std::invalid_argument("Diffusion::sample_from: DDPM and DDIM with eta > 0 need an Rng, got nullptr");
+      throw ConfigError("Diffusion::sample_from: DDPM and DDIM with eta > 0 need an Rng, got nullptr");
     zero_padding(x, pad);
     GuidedModel<T, Model> guided(model, text, text_pad, pad, x.cols(), cfg_.cfg_scale, cfg_.cfg);
     std::vector<T> times;  // the network times of all steps, so the model can precompute per-time work
@@ -203,17 +203,17 @@ class Diffusion {
   void validate() const {
     const std::string who = "Diffusion";
     if (cfg_.train_steps < 2)
-      throw std::invalid_argument(who + ": train_steps must be >= 2, got " + std::to_string(cfg_.train_steps));
+      throw ConfigError(who + ": train_steps must be >= 2, got " + std::to_string(cfg_.train_steps));
     if (cfg_.steps < 1 || cfg_.steps > cfg_.train_steps)
-      throw std::invalid_argument(who + ": steps must be in [1, train_steps = " + std::to_string(cfg_.train_steps) +
+      throw ConfigError(who + ": steps must be in [1, train_steps = " + std::to_string(cfg_.train_steps) +
                                   "], got " + std::to_string(cfg_.steps));
     if (cfg_.schedule == BetaSchedule::Linear &&
         !(cfg_.beta_start > 0.0 && cfg_.beta_start <= cfg_.beta_end && cfg_.beta_end < 1.0))
-      throw std::invalid_argument(who + ": linear schedule needs 0 < beta_start <= beta_end < 1, got " +
+      throw ConfigError(who + ": linear schedule needs 0 < beta_start <= beta_end < 1, got " +
                                   std::to_string(cfg_.beta_start) + ", " + std::to_string(cfg_.beta_end));
     if (cfg_.schedule == BetaSchedule::Cosine &&
         !(cfg_.cosine_offset > 0.0 && cfg_.max_beta > 0.0 && cfg_.max_beta < 1.0))
-      throw std::invalid_argument(who + ": cosine schedule needs cosine_offset > 0 and 0 < max_beta < 1, got " +
+      throw ConfigError(who + ": cosine schedule needs cosine_offset > 0 and 0 < max_beta < 1, got " +
                                   std::to_string(cfg_.cosine_offset) + ", " + std::to_string(cfg_.max_beta));
     detail::check_probability(who, "eta", cfg_.eta);
     detail::check_guidance(who, cfg_.cfg_scale);

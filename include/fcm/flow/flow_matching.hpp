@@ -10,6 +10,7 @@
 // comparison is a change of the generator type and nothing else.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/flow/solver.hpp"
@@ -19,7 +20,6 @@
 #include <cmath>
 #include <concepts>
 #include <span>
-#include <stdexcept>
 #include <string>
 #include <type_traits>
 #include <utility>
@@ -118,7 +118,7 @@ class GuidedModel {
         scale_(scale),
         stacked_(guidance && scale != 1.0),
         cond_(prepare(model, text, text_pad, pad, stacked_)) {
-    if (!std::isfinite(scale)) throw std::invalid_argument("GuidedModel: guidance scale must be finite");
+    if (!std::isfinite(scale)) throw ConfigError("GuidedModel: guidance scale must be finite");
     if (dim < 1) throw ShapeError("GuidedModel: latent dim must be >= 1, got " + std::to_string(dim));
     const Index n = pad.rows();
     if (stacked_) {
@@ -246,12 +246,12 @@ using TimeSampling = std::variant<UniformTime, LogitNormalTime>;
 inline void validate_time_sampling(const TimeSampling& policy, const std::string& who) {
   if (const auto* u = std::get_if<UniformTime>(&policy)) {
     if (!(u->lo >= 0.0 && u->lo < u->hi && u->hi <= 1.0))
-      throw std::invalid_argument(who + ": UniformTime needs 0 <= lo < hi <= 1, got lo = " + std::to_string(u->lo) +
+      throw ConfigError(who + ": UniformTime needs 0 <= lo < hi <= 1, got lo = " + std::to_string(u->lo) +
                                   ", hi = " + std::to_string(u->hi));
   } else {
     const auto& l = std::get<LogitNormalTime>(policy);
     if (!std::isfinite(l.m) || !(l.s > 0.0 && std::isfinite(l.s)))
-      throw std::invalid_argument(who + ": LogitNormalTime needs a finite m and s > 0, got m = " +
+      throw ConfigError(who + ": LogitNormalTime needs a finite m and s > 0, got m = " +
                                   std::to_string(l.m) + ", s = " + std::to_string(l.s));
   }
 }
@@ -267,12 +267,12 @@ namespace detail {
 
 inline void check_probability(const std::string& who, const char* name, double p) {
   if (!(p >= 0.0 && p <= 1.0))
-    throw std::invalid_argument(who + ": " + name + " must be in [0, 1], got " + std::to_string(p));
+    throw ConfigError(who + ": " + name + " must be in [0, 1], got " + std::to_string(p));
 }
 
 inline void check_guidance(const std::string& who, double scale) {
   if (!(std::isfinite(scale) && scale >= 0.0))
-    throw std::invalid_argument(who + ": cfg_scale must be finite and >= 0, got " + std::to_string(scale));
+    throw ConfigError(who + ": cfg_scale must be finite and >= 0, got " + std::to_string(scale));
 }
 
 // N(0, I) on the valid rows (drawn in row order, sample by sample), exactly 0 on padded rows.
@@ -426,7 +426,7 @@ class FlowMatching {
 
   static TimeGrid make_grid(const Config& cfg) {
     if (!cfg.grid.empty()) return TimeGrid(cfg.grid);
-    if (cfg.steps < 1) throw std::invalid_argument("FlowMatching: steps must be >= 1, got " + std::to_string(cfg.steps));
+    if (cfg.steps < 1) throw ConfigError("FlowMatching: steps must be >= 1, got " + std::to_string(cfg.steps));
     return TimeGrid::uniform(cfg.steps);
   }
 

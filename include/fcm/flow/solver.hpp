@@ -13,12 +13,12 @@
 // with k1 = f(z, t). The flow head integrates t = 0 (noise) -> 1 (data); the paper uses 40 Euler steps.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <array>
 #include <cmath>
 #include <concepts>
-#include <stdexcept>
 #include <string>
 #include <type_traits>
 #include <utility>
@@ -30,7 +30,7 @@ namespace fcm {
 class TimeGrid {
  public:
   static TimeGrid uniform(int steps) {
-    if (steps < 1) throw std::invalid_argument("TimeGrid::uniform: steps must be >= 1, got " + std::to_string(steps));
+    if (steps < 1) throw ConfigError("TimeGrid::uniform: steps must be >= 1, got " + std::to_string(steps));
     std::vector<double> p(static_cast<size_t>(steps) + 1);
     // i / N rather than an accumulated sum, so the last point is exactly 1.
     for (int i = 0; i <= steps; ++i) p[static_cast<size_t>(i)] = static_cast<double>(i) / steps;
@@ -40,13 +40,13 @@ class TimeGrid {
   // Any grid: at least two points, strictly increasing, from exactly 0 to exactly 1.
   explicit TimeGrid(std::vector<double> points) : points_(std::move(points)) {
     if (points_.size() < 2)
-      throw std::invalid_argument("TimeGrid: needs at least 2 points (0 and 1), got " + std::to_string(points_.size()));
+      throw ConfigError("TimeGrid: needs at least 2 points (0 and 1), got " + std::to_string(points_.size()));
     if (points_.front() != 0.0 || points_.back() != 1.0)
-      throw std::invalid_argument("TimeGrid: must start at exactly 0 and end at exactly 1, got " +
+      throw ConfigError("TimeGrid: must start at exactly 0 and end at exactly 1, got " +
                                   std::to_string(points_.front()) + " .. " + std::to_string(points_.back()));
     for (size_t i = 1; i < points_.size(); ++i)
       if (!(points_[i] > points_[i - 1]))
-        throw std::invalid_argument("TimeGrid: points must increase strictly; point " + std::to_string(i) + " = " +
+        throw ConfigError("TimeGrid: points must increase strictly; point " + std::to_string(i) + " = " +
                                     std::to_string(points_[i]) + " follows " + std::to_string(points_[i - 1]));
   }
 

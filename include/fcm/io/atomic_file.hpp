@@ -1,5 +1,5 @@
-// File primitives shared by every fcm reader and writer: the two I/O exception types, reading a whole file,
-// and the atomic writer through which every file fcm produces is written.
+// File primitives shared by every fcm reader and writer: reading a whole file, and the atomic writer through
+// which every file fcm produces is written.
 //
 // A checkpoint that is overwritten in place and interrupted (crash, full disk, Ctrl-C) destroys the only
 // copy of a model. So a writer goes to `<dest>.tmp.<pid>.<n>` in the destination's directory (rename is only
@@ -7,6 +7,8 @@
 // on any failure, or when destroyed without commit, the temporary file is removed. Readers therefore see
 // either the old file or the complete new one, never a half-written one. POSIX only.
 #pragma once
+
+#include "fcm/core/error.hpp"
 
 #include <fcntl.h>
 #include <sys/stat.h>
@@ -24,17 +26,6 @@
 #include <vector>
 
 namespace fcm {
-
-// The contents of a file are malformed or violate a contract (bad header, out-of-range offsets, NaN in a
-// parameter, a missing tensor...). The message names the file, the tensor or field, and what was expected.
-struct FormatError : std::runtime_error {
-  using std::runtime_error::runtime_error;
-};
-
-// The operating system refused: a file could not be opened, read, written, synced or renamed.
-struct IoError : std::runtime_error {
-  using std::runtime_error::runtime_error;
-};
 
 namespace detail {
 

@@ -7,6 +7,7 @@
 // is a FormatError naming the file and the tensor, raised before the module is modified.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
@@ -59,7 +60,7 @@ std::vector<std::pair<std::string, Parameter<T>*>> unique_parameters(M& module, 
   std::set<std::string> seen;
   for (const auto& [n, p] : params) {
     if (!seen.insert(n).second)
-      throw std::invalid_argument(what + ": the module has two parameters named '" + n + "'");
+      throw ConfigError(what + ": the module has two parameters named '" + n + "'");
     if (shape_numel(p->shape) != p->value.size())
       throw ShapeError(what + ": parameter '" + n + "' has logical shape " + dims_string(p->shape) +
                        " but a value of shape " + shape_of(p->value));

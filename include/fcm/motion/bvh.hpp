@@ -31,6 +31,7 @@
 // selects the other reading found in some tools. A joint's position is G_j's translation.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
 
@@ -101,7 +102,7 @@ struct Bvh {
       c += static_cast<Index>(j.channels.size());
     }
   }
-  // Throws std::invalid_argument (naming `who`) unless the skeleton and motion are consistent and
+  // Throws ShapeError (naming `who`) unless the skeleton and motion are consistent and
   // writable: one root first, parents before children, unique non-empty names without '{', '}' or
   // whitespace other than single inner spaces, no repeated channel, channel columns that tile
   // [0, channel_count) without overlap, motion.cols() == channel_count(), frame_time > 0, all finite.
@@ -544,7 +545,7 @@ inline bool valid_joint_name(const std::string& n) {
 }  // namespace detail
 
 inline void Bvh::validate(const std::string& who) const {
-  auto bad = [&](const std::string& what) { throw std::invalid_argument(who + ": " + what); };
+  auto bad = [&](const std::string& what) { throw ShapeError(who + ": " + what); };
   if (joints.empty()) bad("the skeleton has no joints");
   if (!(frame_time > 0) || !std::isfinite(frame_time)) bad("frame_time must be a positive number of seconds, got " + std::to_string(frame_time));
   std::vector<char> used(static_cast<size_t>(channel_count()), 0);
@@ -612,9 +613,9 @@ inline std::pair<Eigen::Matrix3d, Eigen::Vector3d> local_transform(const Bvh& bv
 // opt.end_sites the End Site tips follow, one xyz triple per joint that has one, in joint order.
 inline Matrix<double> forward_kinematics(const Bvh& bvh, const FkOptions& opt = {}) {
   const size_t nj = bvh.joints.size();
-  if (nj == 0) throw std::invalid_argument("forward_kinematics: the skeleton has no joints");
+  if (nj == 0) throw ShapeError("forward_kinematics: the skeleton has no joints");
   if (bvh.motion.cols() != bvh.channel_count())
-    throw std::invalid_argument("forward_kinematics: motion must have " + std::to_string(bvh.channel_count()) +
+    throw ShapeError("forward_kinematics: motion must have " + std::to_string(bvh.channel_count()) +
                                 " columns (one per channel), got " + shape_of(bvh.motion));
   Index ne = 0;
   if (opt.end_sites)

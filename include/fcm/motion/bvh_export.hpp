@@ -37,6 +37,7 @@
 // any input exactly at the cost of a less conventional file.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
 #include "fcm/motion/bvh.hpp"
@@ -50,7 +51,6 @@
 #include <array>
 #include <cmath>
 #include <filesystem>
-#include <stdexcept>
 #include <string>
 #include <string_view>
 #include <vector>
@@ -79,7 +79,7 @@ inline std::array<int, 3> parse_euler_order(const std::string& order, const char
     ok = a[k] >= 0;
   }
   ok = ok && a[0] != a[1] && a[1] != a[2] && a[0] != a[2];
-  if (!ok) throw std::invalid_argument(std::string("ExportOptions::") + what + ": expected a permutation of \"XYZ\", got \"" + order + "\"");
+  if (!ok) throw ConfigError(std::string("ExportOptions::") + what + ": expected a permutation of \"XYZ\", got \"" + order + "\"");
   return a;
 }
 
@@ -230,10 +230,10 @@ inline Bvh smpl22_to_bvh(const Matrix<double>& joints, const ExportOptions& opt 
     throw ShapeError(who + ": joints must be [T, 66] (22 joints x, y, z per frame) with T >= 1, got " + shape_of(joints));
   const std::ptrdiff_t bad = fcm::detail::first_nonfinite(joints.data(), joints.size());
   if (bad >= 0)
-    throw std::invalid_argument(who + ": non-finite joint coordinate at frame " + std::to_string(bad / joints.cols()) +
+    throw ShapeError(who + ": non-finite joint coordinate at frame " + std::to_string(bad / joints.cols()) +
                                 ", joint " + std::to_string((bad % joints.cols()) / 3));
   if (!(opt.fps > 0) || !std::isfinite(opt.fps))
-    throw std::invalid_argument(who + ": ExportOptions::fps must be positive, got " + std::to_string(opt.fps));
+    throw ConfigError(who + ": ExportOptions::fps must be positive, got " + std::to_string(opt.fps));
   const auto root_order = detail::parse_euler_order(opt.root_order, "root_order");
   const auto joint_order = detail::parse_euler_order(opt.joint_order, "joint_order");
 

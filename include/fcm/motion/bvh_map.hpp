@@ -41,6 +41,7 @@
 // * "smpl22": a BVH written by fcm/motion/bvh_export.hpp (joint names = kJointNames, metres, Y up).
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
 #include "fcm/motion/bvh.hpp"
@@ -51,7 +52,6 @@
 #include <array>
 #include <cmath>
 #include <filesystem>
-#include <stdexcept>
 #include <string>
 #include <string_view>
 #include <utility>
@@ -159,19 +159,19 @@ inline JointMap smpl22_joint_map() {
   return m;
 }
 
-// "bandai", "cmu" or "smpl22"; std::invalid_argument otherwise.
+// "bandai", "cmu" or "smpl22"; ConfigError otherwise.
 inline JointMap joint_map_preset(std::string_view name) {
   if (name == "bandai") return bandai_joint_map();
   if (name == "cmu") return cmu_joint_map();
   if (name == "smpl22") return smpl22_joint_map();
-  throw std::invalid_argument("joint_map_preset: unknown preset '" + std::string(name) +
+  throw ConfigError("joint_map_preset: unknown preset '" + std::string(name) +
                               "' (expected 'bandai', 'cmu' or 'smpl22')");
 }
 
 // Binds the map to the skeleton: the first naming whose joints all exist. FormatError (naming `source`)
-// listing what each naming lacks when none fits; std::invalid_argument for a malformed map.
+// listing what each naming lacks when none fits; ConfigError for a malformed map.
 inline ResolvedJointMap resolve_joint_map(const JointMap& map, const Bvh& bvh, const std::string& source = "<bvh>") {
-  if (map.namings.empty()) throw std::invalid_argument("resolve_joint_map: joint map '" + map.name + "' has no naming");
+  if (map.namings.empty()) throw ConfigError("resolve_joint_map: joint map '" + map.name + "' has no naming");
   std::string why;
   for (const JointNaming& n : map.namings) {
     ResolvedJointMap r;
@@ -182,7 +182,7 @@ inline ResolvedJointMap resolve_joint_map(const JointMap& map, const Bvh& bvh, c
       double wsum = 0;
       for (const JointTerm& t : src) wsum += t.weight;
       if (src.empty() || std::abs(wsum - 1.0) > 1e-12)
-        throw std::invalid_argument("resolve_joint_map: joint map '" + map.name + "', naming '" + n.name + "': the weights of " +
+        throw ConfigError("resolve_joint_map: joint map '" + map.name + "', naming '" + n.name + "': the weights of " +
                                     kJointNames[static_cast<size_t>(j)] + " must sum to 1");
       for (const JointTerm& t : src) {
         const int idx = bvh.find(t.joint);
@@ -205,7 +205,7 @@ inline ResolvedJointMap resolve_joint_map(const JointMap& map, const Bvh& bvh, c
 // round(1 / frame_time) when within `snap_tolerance` of an integer, else 1 / frame_time.
 inline double source_fps(double frame_time, double snap_tolerance = 1e-3) {
   if (!(frame_time > 0) || !std::isfinite(frame_time))
-    throw std::invalid_argument("source_fps: frame_time must be a positive number of seconds, got " + std::to_string(frame_time));
+    throw ConfigError("source_fps: frame_time must be a positive number of seconds, got " + std::to_string(frame_time));
   const double fps = 1.0 / frame_time;
   const double r = std::round(fps);
   return std::abs(fps - r) < snap_tolerance ? r : fps;
@@ -222,7 +222,7 @@ inline Index resampled_frames(Index frames, double src_fps, double dst_fps) {
 // |w| < 1e-9), y_k = (1 - w) x_i + w x_min(i+1, F-1). Equal rates return x unchanged.
 inline Matrix<double> resample_linear(const Matrix<double>& x, double src_fps, double dst_fps) {
   if (!(src_fps > 0) || !(dst_fps > 0) || !std::isfinite(src_fps) || !std::isfinite(dst_fps))
-    throw std::invalid_argument("resample_linear: rates must be positive, got src_fps " + std::to_string(src_fps) +
+    throw ConfigError("resample_linear: rates must be positive, got src_fps " + std::to_string(src_fps) +
                                 ", dst_fps " + std::to_string(dst_fps));
   const Index nf = x.rows();
   const Index n = resampled_frames(nf, src_fps, dst_fps);

@@ -17,6 +17,7 @@
 // tracks are [T, 22*4] (w, x, y, z per joint); 6D tracks [T, 22*6].
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/npy.hpp"
 #include "fcm/motion/quaternion.hpp"
@@ -26,7 +27,6 @@
 #include <array>
 #include <cmath>
 #include <filesystem>
-#include <stdexcept>
 #include <string>
 #include <utility>
 #include <vector>
@@ -121,7 +121,7 @@ inline void require_finite(const std::string& what, const Matrix<double>& m) {
   for (Index r = 0; r < m.rows(); ++r)
     for (Index c = 0; c < m.cols(); ++c)
       if (!std::isfinite(m(r, c)))
-        throw std::invalid_argument(what + ": value at [" + std::to_string(r) + ", " + std::to_string(c) +
+        throw ShapeError(what + ": value at [" + std::to_string(r) + ", " + std::to_string(c) +
                                     "] is not finite");
 }
 
@@ -185,7 +185,7 @@ inline Matrix<double> uniform_skeleton(const Matrix<double>& joints, const Matri
 // normalised weights exp(-k^2 / (2 sigma^2)) for |k| <= int(truncate * sigma + 0.5), edges replicated (also
 // when T is shorter than the kernel).
 inline Matrix<double> gaussian_filter_nearest(const Matrix<double>& x, double sigma, double truncate = 4.0) {
-  if (!(sigma > 0)) throw std::invalid_argument("gaussian_filter_nearest: sigma must be > 0");
+  if (!(sigma > 0)) throw ConfigError("gaussian_filter_nearest: sigma must be > 0");
   const Index radius = static_cast<Index>(truncate * sigma + 0.5);
   std::vector<double> w(static_cast<size_t>(2 * radius + 1));
   double sum = 0;
@@ -248,7 +248,7 @@ inline Matrix<double> inverse_kinematics(const Matrix<double>& joints, bool smoo
 
 // process_file(joints, feet_thre): joints [T, 66] (T >= 2; metres, Y up, 20 fps), target_skeleton [22, 3]
 // (the pose whose bone lengths are imposed; HumanML3D uses frame 0 of clip 000021) -> every stage.
-// Throws std::invalid_argument when the result is not finite (a zero-length bone, or hips and shoulders
+// Throws ShapeError when the result is not finite (a zero-length bone, or hips and shoulders
 // that cancel, make HumanML3D's procedure undefined).
 inline MotionFeatures process_motion(const Matrix<double>& joints, const Matrix<double>& target_skeleton,
                                      double feet_thre = kFeetThreshold) {
@@ -346,7 +346,7 @@ inline MotionFeatures process_motion(const Matrix<double>& joints, const Matrix<
   for (Index t = 0; t < x.rows(); ++t)
     for (Index d = 0; d < x.cols(); ++d)
       if (!std::isfinite(x(t, d)))
-        throw std::invalid_argument("joints_to_features: feature [" + std::to_string(t) + ", " + std::to_string(d) +
+        throw ShapeError("joints_to_features: feature [" + std::to_string(t) + ", " + std::to_string(d) +
                                     "] is not finite: a zero-length bone, a facing exactly along -Z, or hip and "
                                     "shoulder vectors that cancel make HumanML3D's procedure undefined");
   return out;
@@ -404,10 +404,10 @@ class Normalizer {
                        std::to_string(std_.cols()) + " (expected the same, non-zero)");
     for (Index d = 0; d < std_.cols(); ++d) {
       if (!std::isfinite(mean_(d)))
-        throw std::invalid_argument(source + ": mean[" + std::to_string(d) + "] = " + std::to_string(mean_(d)) +
+        throw ShapeError(source + ": mean[" + std::to_string(d) + "] = " + std::to_string(mean_(d)) +
                                     "; every mean must be finite");
       if (!(std_(d) > 0.0) || !std::isfinite(std_(d)))
-        throw std::invalid_argument(source + ": std[" + std::to_string(d) + "] = " + std::to_string(std_(d)) +
+        throw ShapeError(source + ": std[" + std::to_string(d) + "] = " + std::to_string(std_(d)) +
                                     "; every std must be finite and > 0");
     }
   }
@@ -436,7 +436,7 @@ class Normalizer {
       throw ShapeError("Normalizer::with_feature_bias: needs the " + std::to_string(kFeatureDim) + "-d layout, got " +
                        std::to_string(dim()) + " dims");
     if (!(feat_bias > 0.0) || !std::isfinite(feat_bias))
-      throw std::invalid_argument("Normalizer::with_feature_bias: feat_bias = " + std::to_string(feat_bias) +
+      throw ConfigError("Normalizer::with_feature_bias: feat_bias = " + std::to_string(feat_bias) +
                                   ", expected a finite value > 0");
     Normalizer n = *this;
     n.std_.segment(kRootYawVelOffset, kRicOffset - kRootYawVelOffset) /= feat_bias;

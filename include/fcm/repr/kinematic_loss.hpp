@@ -20,6 +20,7 @@
 // The gradient is always w.r.t. the predicted normalised features; the target is a constant.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/motion/features.hpp"
 #include "fcm/motion/recover.hpp"
@@ -93,10 +94,10 @@ class KinematicLoss {
                                                       {"acc", cfg.acc},   {"jerk", cfg.jerk}, {"global", cfg.global}};
     for (const auto& [name, w] : weights)
       if (!(w >= 0.0) || !std::isfinite(w))
-        throw std::invalid_argument(std::string("KinematicLoss: weight ") + name + " = " + std::to_string(w) +
+        throw ConfigError(std::string("KinematicLoss: weight ") + name + " = " + std::to_string(w) +
                                     ", expected a finite value >= 0");
     if (!(cfg.smooth_l1_beta >= 0.0) || !std::isfinite(cfg.smooth_l1_beta))
-      throw std::invalid_argument("KinematicLoss: smooth_l1_beta = " + std::to_string(cfg.smooth_l1_beta) +
+      throw ConfigError("KinematicLoss: smooth_l1_beta = " + std::to_string(cfg.smooth_l1_beta) +
                                   ", expected a finite value >= 0");
   }
 

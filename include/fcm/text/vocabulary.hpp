@@ -19,6 +19,7 @@
 // classifier-free guidance zeroes the features instead of encoding an empty caption.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
 
@@ -140,11 +141,11 @@ class Vocabulary {
   Vocabulary() : Vocabulary(std::vector<std::string>{}) {}
 
   // words[i] gets id first_word_id + i. Each must be a word tokenize_caption produces (lower case, no
-  // separator) and appear once; max_tokens >= 2 (<bos> and one word). Throws std::invalid_argument.
+  // separator) and appear once; max_tokens >= 2 (<bos> and one word). Throws ConfigError.
   explicit Vocabulary(std::vector<std::string> words, Index max_tokens = VocabularyConfig{}.max_tokens)
       : max_tokens_(max_tokens) {
     if (max_tokens < 2)
-      throw std::invalid_argument("Vocabulary: max_tokens must be >= 2 (<bos> and one word), got " +
+      throw ConfigError("Vocabulary: max_tokens must be >= 2 (<bos> and one word), got " +
                                   std::to_string(max_tokens));
     tokens_ = reserved_tokens();
     tokens_.reserve(tokens_.size() + words.size());
@@ -152,18 +153,18 @@ class Vocabulary {
       const std::string& w = words[i];
       const auto toks = tokenize_caption(w);
       if (toks.size() != 1 || toks[0] != w)
-        throw std::invalid_argument("Vocabulary: word " + std::to_string(i) + " '" + w +
+        throw ConfigError("Vocabulary: word " + std::to_string(i) + " '" + w +
                                     "' is not one lower-case word as tokenize_caption produces it");
       const Index id = first_word_id + static_cast<Index>(i);
-      if (!index_.emplace(w, id).second) throw std::invalid_argument("Vocabulary: word '" + w + "' appears twice");
+      if (!index_.emplace(w, id).second) throw ConfigError("Vocabulary: word '" + w + "' appears twice");
       tokens_.push_back(std::move(words[i]));
     }
   }
 
   // The words of `captions` seen at least cfg.min_count times, most frequent first, ties in byte order.
   static Vocabulary build(const std::vector<std::string>& captions, const VocabularyConfig& cfg = {}) {
-    if (cfg.min_count < 1) throw std::invalid_argument("Vocabulary::build: min_count must be >= 1, got " + std::to_string(cfg.min_count));
-    if (cfg.max_words < 0) throw std::invalid_argument("Vocabulary::build: max_words must be >= 0 (0 = all), got " + std::to_string(cfg.max_words));
+    if (cfg.min_count < 1) throw ConfigError("Vocabulary::build: min_count must be >= 1, got " + std::to_string(cfg.min_count));
+    if (cfg.max_words < 0) throw ConfigError("Vocabulary::build: max_words must be >= 0 (0 = all), got " + std::to_string(cfg.max_words));
     std::map<std::string, Index> counts;
     for (const auto& c : captions)
       for (auto& w : tokenize_caption(c)) ++counts[std::move(w)];
@@ -193,11 +194,11 @@ class Vocabulary {
   }
   const std::vector<std::string>& tokens() const { return tokens_; }  // id -> token, reserved first
 
-  // <bos> w1 ... as ids, at most max_tokens of them. Throws std::invalid_argument for a caption without words.
+  // <bos> w1 ... as ids, at most max_tokens of them. Throws ConfigError for a caption without words.
   std::vector<Index> encode(std::string_view caption) const {
     const auto words = tokenize_caption(caption);
     if (words.empty())
-      throw std::invalid_argument("Vocabulary::encode: caption '" + std::string(caption) +
+      throw ConfigError("Vocabulary::encode: caption '" + std::string(caption) +
                                   "' has no word (a caption needs at least one)");
     const size_t n = std::min(words.size(), static_cast<size_t>(max_tokens_ - 1));
     std::vector<Index> ids;
@@ -210,23 +211,23 @@ class Vocabulary {
   // The captions padded to a common length: time = 0 takes the longest caption's token count, a larger
   // time pads every caption to it (a fixed shape for every batch).
   TokenBatch batch(const std::vector<std::string>& captions, Index time = 0) const {
-    if (captions.empty()) throw std::invalid_argument("Vocabulary::batch: no captions");
-    if (time < 0) throw std::invalid_argument("Vocabulary::batch: time must be >= 0 (0 = longest), got " + std::to_string(time));
+    if (captions.empty()) throw ConfigError("Vocabulary::batch: no captions");
+    if (time < 0) throw ConfigError("Vocabulary::batch: time must be >= 0 (0 = longest), got " + std::to_string(time));
     std::vector<std::vector<Index>> per(captions.size());
     std::vector<Index> lengths(captions.size());
     Index longest = 0;
     for (size_t b = 0; b < captions.size(); ++b) {
       try {
         per[b] = encode(captions[b]);
-      } catch (const std::invalid_argument& e) {
-        throw std::invalid_argument(std::string(e.what()) + " (caption " + std::to_string(b) + " of the batch)");
+      } catch (const ConfigError& e) {
+        throw ConfigError(std::string(e.what()) + " (caption " + std::to_string(b) + " of the batch)");
       }
       lengths[b] = static_cast<Index>(per[b].size());
       longest = std::max(longest, lengths[b]);
     }
     if (time == 0) time = longest;
     if (time < longest)
-      throw std::invalid_argument("Vocabulary::batch: time " + std::to_string(time) + " is shorter than the longest caption (" +
+      throw ConfigError("Vocabulary::batch: time " + std::to_string(time) + " is shorter than the longest caption (" +
                                   std::to_string(longest) + " tokens)");
     TokenBatch out;
     out.ids.assign(captions.size() * static_cast<size_t>(time), pad_id);
@@ -272,7 +273,7 @@ class Vocabulary {
     }
     try {
       return Vocabulary(std::move(words), j["max_tokens"].get<Index>());
-    } catch (const std::invalid_argument& e) {
+    } catch (const ConfigError& e) {
       std::string what = e.what();
       if (what.rfind("Vocabulary: ", 0) == 0) what.erase(0, 12);
       return fail("field 'tokens': " + what);

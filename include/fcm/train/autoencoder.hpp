@@ -12,6 +12,7 @@
 // and non-trainable, so a checkpoint of the module holds it and AdamW skips it).
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -96,7 +97,7 @@ class Autoencoder {
   // Stage 2: freeze encoder and representation (the coupling is inside it). Stage 1 leaves every flag as
   // the modules set it (the codebook's EMA state stays non-trainable).
   void set_stage(int stage) {
-    if (stage != 1 && stage != 2) throw std::invalid_argument("Autoencoder: stage must be 1 or 2, got " + std::to_string(stage));
+    if (stage != 1 && stage != 2) throw ConfigError("Autoencoder: stage must be 1 or 2, got " + std::to_string(stage));
     stage_ = stage;
     if (stage == 2) {
       for_each_parameter<T>(encoder_, [](const std::string&, Parameter<T>& p) { p.trainable = false; });

@@ -27,6 +27,7 @@
 // has a latent branch (hybrid, latent); the token representation has none, so it trains without it.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
 #include "fcm/repr/kinematic_loss.hpp"
@@ -37,7 +38,6 @@
 #include <filesystem>
 #include <fstream>
 #include <set>
-#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -179,10 +179,10 @@ struct TrainConfig {
 namespace detail {
 
 inline void reject_unknown(const nlohmann::json& j, const std::string& path, const std::set<std::string>& known) {
-  if (!j.is_object()) throw std::invalid_argument("config: '" + (path.empty() ? std::string("<root>") : path) + "' must be an object");
+  if (!j.is_object()) throw ConfigError("config: '" + (path.empty() ? std::string("<root>") : path) + "' must be an object");
   for (auto it = j.begin(); it != j.end(); ++it)
     if (!known.count(it.key()))
-      throw std::invalid_argument("config: unknown key '" + path + (path.empty() ? "" : ".") + it.key() + "'");
+      throw ConfigError("config: unknown key '" + path + (path.empty() ? "" : ".") + it.key() + "'");
 }
 
 template <class V>
@@ -191,7 +191,7 @@ void read_key(const nlohmann::json& j, const std::string& path, const char* key,
   try {
     out = j.at(key).get<V>();
   } catch (const nlohmann::json::exception&) {
-    throw std::invalid_argument("config: '" + path + (path.empty() ? "" : ".") + key + "' has the wrong type (" +
+    throw ConfigError("config: '" + path + (path.empty() ? "" : ".") + key + "' has the wrong type (" +
                                 j.at(key).type_name() + ")");
   }
 }
@@ -233,7 +233,7 @@ inline void read_flow(const nlohmann::json& f, FlowStageConfig& c) {
     read_key(f, "flow", "block", b);
     if (b == "orbit") c.block = FlowBlockKind::Orbit;
     else if (b == "nova") c.block = FlowBlockKind::Nova;
-    else throw std::invalid_argument("config: flow.block '" + b + "' (expected orbit or nova)");
+    else throw ConfigError("config: flow.block '" + b + "' (expected orbit or nova)");
   }
   read_key(f, "flow", "d_model", c.d_model);
   read_key(f, "flow", "depth", c.depth);
@@ -287,7 +287,7 @@ inline nlohmann::json kinematic_json(const KinematicLossConfig& k) {
 
 inline void validate(const TrainConfig& c) {
   const auto need = [](bool ok, const std::string& what) {
-    if (!ok) throw std::invalid_argument("config: " + what);
+    if (!ok) throw ConfigError("config: " + what);
   };
   need(c.model.d_model > 0 && c.model.layers > 0 && c.model.heads > 0 && c.model.mlp_hidden > 0,
        "model.d_model, layers, heads and mlp_hidden must be positive");
@@ -350,7 +350,7 @@ inline TrainConfig parse_config(const nlohmann::json& j) {
     if (r == "hybrid") c.representation = RepresentationKind::Hybrid;
     else if (r == "latent") c.representation = RepresentationKind::Latent;
     else if (r == "token") c.representation = RepresentationKind::Token;
-    else throw std::invalid_argument("config: representation '" + r + "' (expected hybrid, latent or token)");
+    else throw ConfigError("config: representation '" + r + "' (expected hybrid, latent or token)");
   }
   read_key(j, "", "seed", c.seed);
   if (j.contains("model")) {
@@ -428,14 +428,14 @@ inline TrainConfig parse_config_text(const std::string& text, const std::string&
   try {
     j = nlohmann::json::parse(text);
   } catch (const nlohmann::json::parse_error& e) {
-    throw std::invalid_argument("config " + source + ": not valid JSON: " + e.what());
+    throw ConfigError("config " + source + ": not valid JSON: " + e.what());
   }
   try {
     return parse_config(j);
-  } catch (const std::invalid_argument& e) {
+  } catch (const Error& e) {
     std::string what = e.what();
     if (what.rfind("config: ", 0) == 0) what.erase(0, 8);
-    throw std::invalid_argument(source + ": " + what);
+    throw ConfigError(source + ": " + what);
   }
 }
 

@@ -17,6 +17,7 @@
 // log.csv. Resume is bit-exact like stages 1-2: step s uses its own seeded Rng and batch.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/data/hash.hpp"
@@ -88,7 +89,7 @@ std::pair<RowVector<double>, RowVector<double>> latent_statistics(const LatentEn
         n += 1;
       }
   }
-  if (n == 0) throw std::invalid_argument("latent_statistics: the data gives no latent frame");
+  if (n == 0) throw ConfigError("latent_statistics: the data gives no latent frame");
   const RowVector<double> mean = sum / n;
   RowVector<double> sd = (sq / n - mean.array().square().matrix()).cwiseMax(0.0).cwiseSqrt();
   sd = sd.cwiseMax(1e-4);
@@ -199,7 +200,7 @@ class FlowTrainer {
     const FlowMatching<Euler<T>> fm(flow_matching_config(f));
     const auto plan = heldout_->plan(0);
     const size_t n = std::min(plan.size(), static_cast<size_t>(cfg_.flow.eval_batches));
-    if (n == 0) throw std::invalid_argument("FlowTrainer: the held-out data gives no batch");
+    if (n == 0) throw ConfigError("FlowTrainer: the held-out data gives no batch");
     double total = 0;
     Index rows = 0;
     for (size_t k = 0; k < n; ++k) {

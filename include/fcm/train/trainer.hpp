@@ -18,6 +18,7 @@
 //                          projection heads, the centre); metadata step, stage. Not needed for inference.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/data/hash.hpp"
@@ -85,7 +86,7 @@ inline std::int64_t meta_int(const std::map<std::string, std::string>& m, const 
   try {
     size_t used = 0;
     const long long v = std::stoll(it->second, &used);
-    if (used != it->second.size()) throw std::invalid_argument("trailing");
+    if (used != it->second.size()) throw ConfigError("trailing");
     return v;
   } catch (const std::exception&) {
     throw FormatError("checkpoint '" + file.string() + "': metadata '" + key + "' = '" + it->second +
@@ -152,7 +153,7 @@ class EpochPlan {
       plan_ = batcher_.plan(0);
       plan_epoch_ = 0;
       per_epoch_ = plan_.size();
-      if (per_epoch_ == 0) throw std::invalid_argument(who_ + ": the data gives no batch (too few clips for drop_last?)");
+      if (per_epoch_ == 0) throw ConfigError(who_ + ": the data gives no batch (too few clips for drop_last?)");
     }
     const auto epoch = static_cast<std::uint64_t>(s) / per_epoch_;
     const size_t k = static_cast<size_t>(static_cast<std::uint64_t>(s) % per_epoch_);

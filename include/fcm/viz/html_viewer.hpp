@@ -32,11 +32,11 @@
 // (W/2 + f x/z, H/2 - f y/z), f = (H/2) / tan(fov_y/2). Segments are clipped at z = 0.05 m.
 #pragma once
 
+#include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <charconv>
 #include <cmath>
-#include <stdexcept>
 #include <string>
 #include <string_view>
 #include <vector>
@@ -396,8 +396,8 @@ inline constexpr std::string_view kViewerScript = R"JS(
 // order of values is what counts, the storage order of `joints` does not matter). parents: J entries, -1 for
 // a root, otherwise the index of another joint. names: empty or J names; a name starting with "left"/"right"
 // (or ending in _L/_R) colours that joint's bone by side.
-// Throws fcm::ShapeError for empty or mis-shaped input, std::invalid_argument for a non-finite position,
-// bad parents or a bad fps.
+// Throws fcm::ShapeError for empty or mis-shaped input, a non-finite position or bad parents,
+// fcm::ConfigError for a bad fps.
 template <class Derived>
 std::string render_html_viewer(const Eigen::MatrixBase<Derived>& joints, const std::vector<int>& parents,
                                const HtmlViewerOptions& options = {}, const std::vector<std::string>& names = {}) {
@@ -408,16 +408,16 @@ std::string render_html_viewer(const Eigen::MatrixBase<Derived>& joints, const s
     throw ShapeError("render_html_viewer: joints: expected shape " + shape_string(-1, 3 * J) + " for " +
                      std::to_string(J) + " joints (-1 = any), got " + shape_of(joints));
   if (!names.empty() && static_cast<Index>(names.size()) != J)
-    throw std::invalid_argument("render_html_viewer: names has " + std::to_string(names.size()) + " entries, expected " +
+    throw ShapeError("render_html_viewer: names has " + std::to_string(names.size()) + " entries, expected " +
                                 std::to_string(J) + " (one per joint) or none");
   for (Index j = 0; j < J; ++j) {
     const int p = parents[static_cast<size_t>(j)];
     if (p < -1 || p >= J || p == j)
-      throw std::invalid_argument("render_html_viewer: parents[" + std::to_string(j) + "] = " + std::to_string(p) +
+      throw ShapeError("render_html_viewer: parents[" + std::to_string(j) + "] = " + std::to_string(p) +
                                   " (expected -1 or another joint index below " + std::to_string(J) + ")");
   }
   if (!(options.fps > 0) || !std::isfinite(options.fps))
-    throw std::invalid_argument("render_html_viewer: fps must be positive and finite, got " + std::to_string(options.fps));
+    throw ConfigError("render_html_viewer: fps must be positive and finite, got " + std::to_string(options.fps));
 
   std::string data = "{\"frames\":" + std::to_string(frames) + ",\"joints\":" + std::to_string(J) + ",\"fps\":";
   detail::append_number(data, options.fps);
@@ -434,7 +434,7 @@ std::string render_html_viewer(const Eigen::MatrixBase<Derived>& joints, const s
     for (Index c = 0; c < 3 * J; ++c) {
       const double v = static_cast<double>(joints(t, c));
       if (!std::isfinite(v))
-        throw std::invalid_argument("render_html_viewer: joints has a non-finite value at frame " + std::to_string(t) +
+        throw ShapeError("render_html_viewer: joints has a non-finite value at frame " + std::to_string(t) +
                                     ", joint " + std::to_string(c / 3) + ", coordinate " + "xyz"[c % 3]);
       if (t || c) data += ',';
       detail::append_number(data, v);
