@@ -20,6 +20,7 @@
 #include <cmath>
 #include <concepts>
 #include <string>
+#include <string_view>
 #include <type_traits>
 #include <utility>
 #include <vector>
@@ -224,6 +225,30 @@ concept Solver = detail::SolverScalar<S> && detail::SolverTraits<S> && detail::S
                 WHO ": the Solver needs reserve(rows, cols) and step(f, z, t, h) that advances z (Matrix<Scalar>&) " \
                     "from t to t + h in place, calling f(const Matrix<Scalar>& z, Scalar t, Matrix<Scalar>& v); " \
                     "see docs/flow-sampling.md")
+
+// The library's solvers by name, the one list that configs, Model and the command line accept.
+inline constexpr std::array<std::string_view, 4> kSolverNames = {"euler", "heun", "midpoint", "rk4"};
+
+// "euler, heun, midpoint or rk4", for messages.
+inline std::string solver_names_text() {
+  std::string s;
+  for (size_t i = 0; i < kSolverNames.size(); ++i) {
+    if (i) s += i + 1 == kSolverNames.size() ? " or " : ", ";
+    s += kSolverNames[i];
+  }
+  return s;
+}
+
+// Calls f(std::type_identity<S>{}) with S the solver named `name` over scalar T, and returns its result;
+// ConfigError naming the value and the choices otherwise.
+template <class T, class F>
+decltype(auto) visit_solver(std::string_view name, F&& f) {
+  if (name == Euler<T>::name) return f(std::type_identity<Euler<T>>{});
+  if (name == Heun<T>::name) return f(std::type_identity<Heun<T>>{});
+  if (name == Midpoint<T>::name) return f(std::type_identity<Midpoint<T>>{});
+  if (name == RK4<T>::name) return f(std::type_identity<RK4<T>>{});
+  throw ConfigError("solver '" + std::string(name) + "' (expected " + solver_names_text() + ")");
+}
 
 // Integrates z from grid[0] to grid[N] with `solver`; after each step calls after_step(i, t_{i+1}, z), i
 // 1-based, where the caller re-applies masks or reports progress.
