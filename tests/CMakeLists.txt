@@ -55,3 +55,16 @@ endif()
 add_test(NAME catch_test_names_are_safe
   COMMAND sh -c "! '$<TARGET_FILE:fcm_tests>' --list-test-names-only | grep -n '[][;]'")
 fcm_add_failtest(bad_quantizer "fcm::Hybrid: the Quantizer slot needs backward.ctx, dz_q, commit_weight.")
+
+# Two translation units built with different flags (one with OpenMP, one without) in one program: each gets
+# its own fcm symbols through the ABI namespace (include/fcm/core/abi.hpp). Not linked to fcm_build_flags,
+# whose native preset would put OpenMP on both.
+find_package(OpenMP COMPONENTS CXX)
+if(OpenMP_CXX_FOUND)
+  add_executable(fcm_abi_mix abi/mix_main.cpp abi/mix_other.cpp)
+  target_link_libraries(fcm_abi_mix PRIVATE fcm::fcm ${OpenMP_CXX_LIBRARIES})
+  target_compile_options(fcm_abi_mix PRIVATE -Wall -Wextra -Wpedantic)
+  set_source_files_properties(abi/mix_other.cpp PROPERTIES COMPILE_OPTIONS "${OpenMP_CXX_FLAGS}")
+  target_link_options(fcm_abi_mix PRIVATE ${OpenMP_CXX_FLAGS})
+  add_test(NAME abi_mixed_flags COMMAND fcm_abi_mix)
+endif()

@@ -168,7 +168,7 @@ TEST_CASE("the packed GEMM kernel equals Eigen's product at every row count and 
 }
 
 template <int AOrder, int BOrder, class T>
-void check_gemm(Index m, Index n, Index k, T alpha) {
+void check_gemm(Index m, Index n, Index k, T alpha, bool public_api = false) {
   using Dyn = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, AOrder>;
   using DynB = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, BOrder>;
   // Operands inside larger matrices, so the strides are not the widths.
@@ -181,12 +181,12 @@ void check_gemm(Index m, Index n, Index k, T alpha) {
   ref.block(1, 2, m, n).noalias() += alpha * (a * b);
   const Index lda = AOrder == Eigen::RowMajor ? a_store.cols() : a_store.rows();
   const Index ldb = BOrder == Eigen::RowMajor ? b_store.cols() : b_store.rows();
-  fcm::detail::gemm_accumulate<AOrder, BOrder>(m, n, k, a.data(), lda, b.data(), ldb, c.data() + c.cols() + 2,
-                                               c.cols(), alpha);
+  (public_api ? fcm::detail::gemm_accumulate_public<AOrder, BOrder, T> : fcm::detail::gemm_accumulate<AOrder, BOrder, T>)(
+      m, n, k, a.data(), lda, b.data(), ldb, c.data() + c.cols() + 2, c.cols(), alpha);
   // The summation order may differ (blocking, threads): the bound for k terms, k eps sum |a||b|, twice.
   const double scale = static_cast<double>((a.cwiseAbs() * b.cwiseAbs()).maxCoeff()) * std::abs(double(alpha));
   const double tol = 2.0 * double(k) * double(std::numeric_limits<T>::epsilon()) * scale;
-  INFO("m " << m << ", n " << n << ", k " << k << ", orders " << AOrder << BOrder);
+  INFO("m " << m << ", n " << n << ", k " << k << ", orders " << AOrder << BOrder << (public_api ? ", public API" : ""));
   CHECK(max_abs_diff(c, ref) <= tol);
   CHECK(max_abs_diff(c, random<T>(m + 1, n + 4, 53)) > 0.0);  // it did add something
 }
@@ -200,6 +200,9 @@ TEST_CASE("gemm_accumulate equals Eigen's product in every storage order", "[flo
     check_gemm<Eigen::ColMajor, Eigen::RowMajor>(m, n, k, -1.5);
     check_gemm<Eigen::ColMajor, Eigen::ColMajor>(m, n, k, 2.0);
     check_gemm<Eigen::RowMajor, Eigen::ColMajor, float>(m, n, k, 0.5f);
+    // The path for Eigen versions whose internal interface is not the checked one.
+    check_gemm<Eigen::RowMajor, Eigen::ColMajor>(m, n, k, 1.0, true);
+    check_gemm<Eigen::ColMajor, Eigen::RowMajor, float>(m, n, k, -0.5f, true);
   }
   Matrix<double> c = Matrix<double>::Constant(2, 2, 3.0);
   const Matrix<double> a = Matrix<double>::Ones(2, 0), b = Matrix<double>::Ones(0, 2);

@@ -27,6 +27,7 @@
 // Same seed, inputs, options and thread count: bit-identical output.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/flow/blocks.hpp"
@@ -56,7 +57,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct GenerateOptions {
   int steps = 0;                    // solver (or denoising) steps; 0: the run's flow.sample_steps

@@ -8,9 +8,11 @@
 // caller's doing), std::out_of_range from index-style accessors (as std::vector::at), std::bad_alloc.
 #pragma once
 
+#include "fcm/core/abi.hpp"
+
 #include <stdexcept>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct Error : std::runtime_error {
   using std::runtime_error::runtime_error;

@@ -7,10 +7,14 @@
 // calling thread that only ever grow. Raising EIGEN_STACK_ALLOCATION_LIMIT instead would change Eigen's
 // inline functions in one translation unit and not in another (docs/decisions.md, the ODR note).
 //
-// This uses Eigen's internal level-3 interface (stable from 3.3 through 3.4, the Debian package); the
-// result is checked against Eigen's operator* in tests/flow_perf_path_test.cpp.
+// This uses Eigen's internal level-3 interface, which is not a public API: it is used only for the Eigen
+// versions it was checked with (3.3 through 3.4.x, Debian's is 3.4.0). Any other version takes
+// gemm_accumulate_public, the same product through Eigen's public API, which is correct but allocates its
+// packing buffers like any Eigen product. Both are checked against Eigen's operator* in
+// tests/flow_perf_path_test.cpp.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <Eigen/Core>
@@ -18,8 +22,22 @@
 #include <cstddef>
 #include <vector>
 
-namespace fcm::detail {
+namespace fcm::inline FCM_ABI::detail {
 
+// C [m, n] (row-major, row stride ldc) += alpha * A B through Eigen's public API (see gemm_accumulate).
+template <int AOrder, int BOrder, class T>
+void gemm_accumulate_public(Index m, Index n, Index k, const T* a, Index lda, const T* b, Index ldb, T* c,
+                            Index ldc, T alpha) {
+  if (m == 0 || n == 0 || k == 0) return;
+  using Stride = Eigen::OuterStride<>;
+  constexpr int Dyn = Eigen::Dynamic;
+  const Eigen::Map<const Eigen::Matrix<T, Dyn, Dyn, AOrder>, 0, Stride> am(a, m, k, Stride(lda));
+  const Eigen::Map<const Eigen::Matrix<T, Dyn, Dyn, BOrder>, 0, Stride> bm(b, k, n, Stride(ldb));
+  Eigen::Map<Eigen::Matrix<T, Dyn, Dyn, Eigen::RowMajor>, 0, Stride> cm(c, m, n, Stride(ldc));
+  cm.noalias() += alpha * (am * bm);
+}
+
+#if EIGEN_VERSION_AT_LEAST(3, 3, 0) && !EIGEN_VERSION_AT_LEAST(3, 4, 90)
 template <class T>
 class OwnedGemmBlocking : public Eigen::internal::level3_blocking<T, T> {
  public:
@@ -52,5 +70,12 @@ void gemm_accumulate(Index m, Index n, Index k, const T* a, Index lda, const T* 
                                                  1>::run(m, n, k, a, lda, b, ldb, c, 1, ldc, alpha, blocking,
                                                          nullptr);
 }
+#else
+template <int AOrder, int BOrder, class T>
+void gemm_accumulate(Index m, Index n, Index k, const T* a, Index lda, const T* b, Index ldb, T* c, Index ldc,
+                     T alpha) {
+  gemm_accumulate_public<AOrder, BOrder>(m, n, k, a, lda, b, ldb, c, ldc, alpha);
+}
+#endif
 
 }  // namespace fcm::detail

@@ -9,6 +9,7 @@
 // with Eigen's own OpenMP threading off for the duration).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -29,7 +30,7 @@
 #include <immintrin.h>
 #endif
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 namespace detail {
 

@@ -7,6 +7,7 @@
 // serialisation are all written once, on top of that visitor (docs/conventions.md).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -17,7 +18,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // How a parameter is initialised; held by the parameter so that one `initialize(module, rng)` serves all.
 struct Init {

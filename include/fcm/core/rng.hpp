@@ -5,11 +5,13 @@
 // by the standard; the transforms below are ours.
 #pragma once
 
+#include "fcm/core/abi.hpp"
+
 #include <cmath>
 #include <cstdint>
 #include <random>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 class Rng {
  public:

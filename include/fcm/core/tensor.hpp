@@ -4,6 +4,7 @@
 // B*T rows: row b*T + t holds position t of sample b. Which rows are real is told by a `Padding`.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 
 #include <Eigen/Core>
@@ -13,7 +14,7 @@
 #include <string_view>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 using Index = Eigen::Index;
 

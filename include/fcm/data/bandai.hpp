@@ -20,6 +20,7 @@
 // clip names (not on their order), and adding takes to a group can change only that group's rule-2 pick.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/data/captions.hpp"
 #include "fcm/data/hash.hpp"
@@ -41,7 +42,7 @@
 #include <tuple>
 #include <vector>
 
-namespace fcm::data {
+namespace fcm::inline FCM_ABI::data {
 
 struct BandaiClip {
   std::filesystem::path path;

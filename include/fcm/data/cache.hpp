@@ -15,6 +15,7 @@
 // truncated by something else) is recomputed and replaced.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/data/hash.hpp"
@@ -28,7 +29,7 @@
 #include <system_error>
 #include <utility>
 
-namespace fcm::data {
+namespace fcm::inline FCM_ABI::data {
 
 // Bump when the entry layout or the key derivation changes.
 inline constexpr std::uint64_t kFeatureCacheFormat = 1;

@@ -24,6 +24,7 @@
 // period, like most HumanML3D captions.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/data/hash.hpp"
@@ -33,7 +34,7 @@
 #include <string_view>
 #include <vector>
 
-namespace fcm::data {
+namespace fcm::inline FCM_ABI::data {
 
 enum class Side { none, left, right, both };
 

@@ -6,10 +6,12 @@
 // seed need.
 #pragma once
 
+#include "fcm/core/abi.hpp"
+
 #include <cstdint>
 #include <string_view>
 
-namespace fcm::data {
+namespace fcm::inline FCM_ABI::data {
 
 // splitmix64's output function: a bijection on 64 bits with full avalanche.
 constexpr std::uint64_t mix64(std::uint64_t x) {

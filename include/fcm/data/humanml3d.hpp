@@ -31,6 +31,7 @@
 // fcm::Rng's, so the draws follow the same distribution, not Python's exact numbers.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -54,7 +55,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm::data {
+namespace fcm::inline FCM_ABI::data {
 
 inline constexpr Index kHumanML3DDim = 263;
 static_assert(kHumanML3DDim == motion::kFeatureDim, "the folder format stores the motion representation");

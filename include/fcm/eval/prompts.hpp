@@ -17,6 +17,7 @@
 // Joints are SMPL-22 [T, 66] (x, y, z per joint, metres, 20 fps); 20 = left wrist, 21 = right wrist.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/motion/skeleton.hpp"
@@ -31,7 +32,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm::eval {
+namespace fcm::inline FCM_ABI::eval {
 
 inline constexpr int kLeftWrist = 20;
 inline constexpr int kRightWrist = 21;

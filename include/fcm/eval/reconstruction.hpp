@@ -13,6 +13,7 @@
 //     frames_per_s      reconstruction throughput (wall clock of encode + decode)
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/motion/features.hpp"
 #include "fcm/repr/vae.hpp"
@@ -25,7 +26,7 @@
 #include <string>
 #include <vector>
 
-namespace fcm::eval {
+namespace fcm::inline FCM_ABI::eval {
 
 struct ClipReconstruction {
   Matrix<double> features;  // [T, 263], raw units

@@ -18,6 +18,7 @@
 // output, and padded rows receive no gradient. Dropout is active only when an Rng is passed.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parallel.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
@@ -33,7 +34,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // Both configs have the same fields so FlowTransformer can fill either; only the qk_norm default differs.
 struct OrbitBlockConfig {

@@ -10,6 +10,7 @@
 // integer step k that DDPM's sinusoidal embedding expects.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/flow/flow_matching.hpp"
 
@@ -18,7 +19,7 @@
 #include <string>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 enum class Prediction { Epsilon, Velocity };
 enum class BetaSchedule { Linear, Cosine };

@@ -10,6 +10,7 @@
 // comparison is a change of the generator type and nothing else.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -26,7 +27,7 @@
 #include <variant>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // ---------------------------------------------------------------------------------------------------------
 // The velocity-model interface (inference part). The network is FlowTransformer; any type with these two

@@ -13,6 +13,7 @@
 // with k1 = f(z, t). The flow head integrates t = 0 (noise) -> 1 (data); the paper uses 40 Euler steps.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -25,7 +26,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // The step points t_0 = 0 < t_1 < ... < t_N = 1 (uniform by default).
 class TimeGrid {

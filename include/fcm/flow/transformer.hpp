@@ -13,6 +13,7 @@
 // K/V); velocity() then costs only the latent side per solver step and equals forward() in evaluation mode.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -34,7 +35,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct FlowTransformerConfig {
   Index latent_dim = 256;  // width of the motion latent z

@@ -8,6 +8,7 @@
 // either the old file or the complete new one, never a half-written one. POSIX only.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 
 #include <fcntl.h>
@@ -25,7 +26,7 @@
 #include <string_view>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 namespace detail {
 

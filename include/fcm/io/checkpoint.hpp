@@ -7,6 +7,7 @@
 // is a FormatError naming the file and the tensor, raised before the module is modified.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
@@ -20,7 +21,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct ModuleSaveOptions {
   DType dtype = DType::F32;  // F32, F64 or BF16

@@ -12,6 +12,7 @@
 // (np.save(np.ascontiguousarray(a)) writes C order): every fcm tensor is row-major.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
 
@@ -29,7 +30,7 @@
 #include <type_traits>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // A validated .npy header.
 struct NpyHeader {

@@ -20,6 +20,7 @@
 // ties to even, from float or (in one rounding, not via float) from double; NaN stays NaN, overflow gives inf.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
 
@@ -39,7 +40,7 @@
 #include <type_traits>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 static_assert(std::endian::native == std::endian::little,
               "fcm's file formats are little-endian and the readers copy bytes as they are");

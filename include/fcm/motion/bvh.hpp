@@ -31,6 +31,7 @@
 // selects the other reading found in some tools. A joint's position is G_j's translation.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
@@ -49,7 +50,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm::motion {
+namespace fcm::inline FCM_ABI::motion {
 
 enum class BvhChannel : std::uint8_t { Xposition, Yposition, Zposition, Xrotation, Yrotation, Zrotation };
 

@@ -37,6 +37,7 @@
 // any input exactly at the cost of a less conventional file.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
@@ -55,7 +56,7 @@
 #include <string_view>
 #include <vector>
 
-namespace fcm::motion {
+namespace fcm::inline FCM_ABI::motion {
 
 enum class RestLengths { median, first_frame };
 

@@ -41,6 +41,7 @@
 // * "smpl22": a BVH written by fcm/motion/bvh_export.hpp (joint names = kJointNames, metres, Y up).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
@@ -57,7 +58,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm::motion {
+namespace fcm::inline FCM_ABI::motion {
 
 // One SMPL joint as sum_k weight_k * position(joint_k) over BVH joints (weights summing to 1).
 struct JointTerm {

@@ -17,6 +17,7 @@
 // tracks are [T, 22*4] (w, x, y, z per joint); 6D tracks [T, 22*6].
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/npy.hpp"
@@ -31,7 +32,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm::motion {
+namespace fcm::inline FCM_ABI::motion {
 
 // ---------------------------------------------------------------------------------------------------------
 // The 263 dims (J = 22). Every row t describes frame t of a clip of T frames; the last frame has no row.

@@ -8,6 +8,8 @@
 //   cont6d_to_matrix   Gram-Schmidt: x = unit(a1), z = unit(x x a2), y = z x x, M = [x y z]
 #pragma once
 
+#include "fcm/core/abi.hpp"
+
 #include <Eigen/Core>
 #include <Eigen/Geometry>
 
@@ -15,7 +17,7 @@
 #include <limits>
 #include <type_traits>
 
-namespace fcm::motion {
+namespace fcm::inline FCM_ABI::motion {
 
 template <class T>
 using Vec3 = Eigen::Matrix<T, 3, 1>;

@@ -13,6 +13,7 @@
 // where float rounding would drift with the clip length.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/motion/skeleton.hpp"
 
@@ -20,7 +21,7 @@
 #include <string>
 #include <vector>
 
-namespace fcm::motion {
+namespace fcm::inline FCM_ABI::motion {
 
 template <class T>
 class FeaturesToJoints {

@@ -6,10 +6,12 @@
 // character's left (a character facing +Z has its left joints at +X).
 #pragma once
 
+#include "fcm/core/abi.hpp"
+
 #include <array>
 #include <cstddef>
 
-namespace fcm::motion {
+namespace fcm::inline FCM_ABI::motion {
 
 inline constexpr int kNumJoints = 22;
 inline constexpr double kFps = 20.0;  // HumanML3D's rate; velocities and contacts are per frame at this rate

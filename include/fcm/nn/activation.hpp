@@ -1,12 +1,13 @@
 // Element-wise activations. Each saves its input for backward.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <cmath>
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 enum class GeluForm { Erf, Tanh };  // PyTorch's approximate='none' and approximate='tanh'
 

@@ -11,6 +11,7 @@
 // output exactly 0 (as if every query were padded) instead of PyTorch's NaN from a softmax over -inf.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/gemm.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
@@ -22,7 +23,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct AttentionConfig {
   Index dim = 0;

@@ -7,6 +7,7 @@
 // allocation, page faults and copying cost several times the GEMMs themselves).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -14,7 +15,7 @@
 #include <type_traits>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct Conv1dConfig {
   Index in = 0;

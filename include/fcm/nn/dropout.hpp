@@ -3,12 +3,13 @@
 // and is saved in the context for backward.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 template <class T>
 class Dropout {

@@ -1,6 +1,7 @@
 // Lookup tables and position / time features: Embedding, LearnedPositionalEmbedding, TimestepFeatures.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -8,7 +9,7 @@
 #include <string>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct EmbeddingConfig {
   Index vocab = 0;

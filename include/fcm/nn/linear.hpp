@@ -1,6 +1,7 @@
 // Linear: y = x W^T + b, PyTorch's weight layout [out, in].
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/gemm.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
@@ -14,7 +15,7 @@
 #include <immintrin.h>
 #endif
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // A Linear weight re-laid for the float AVX-512 kernel below: panel p holds W[32p .. 32p+32)^T as [in][32]
 // (k-major, 32 output columns contiguous). Empty where the kernel is not compiled in (double, or no

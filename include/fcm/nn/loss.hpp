@@ -12,12 +12,13 @@
 // A mean over nothing (no elements, or a Padding without valid rows) throws rather than returning NaN.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <cmath>
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 template <class T>
 struct Loss {

@@ -1,12 +1,13 @@
 // The transformer feed-forward: Linear(in -> hidden) -> GELU -> Linear(hidden -> out).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/nn/activation.hpp"
 #include "fcm/nn/linear.hpp"
 
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct MlpConfig {
   Index in = 0;

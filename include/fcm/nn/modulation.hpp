@@ -9,6 +9,7 @@
 // scale and gate gradients to ignore it (every fcm layer already returns 0 there).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/nn/activation.hpp"
@@ -16,7 +17,7 @@
 
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 namespace detail {
 // x [B*T, D] against a per-sample [B, D]; returns B.

@@ -1,13 +1,14 @@
 // Normalisation over the last dimension: LayerNorm (optionally affine) and RMSNorm.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <cmath>
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct LayerNormConfig {
   Index dim = 0;

@@ -2,12 +2,13 @@
 // Used by the distillation heads (one vector per view) and the condition builder (a global text summary).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct MaskedMeanPoolConfig {
   double eps = 1e-6;  // the paper's epsilon; keeps an all-padding sample at 0 instead of NaN

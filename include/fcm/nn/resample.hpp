@@ -5,13 +5,14 @@
 // (mode, lengths); backward is dx_b = W^T dy_b.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <algorithm>
 #include <cmath>
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 enum class ResampleMode {
   Area,    // mean over window i = [floor(i*T_in/T_out), ceil((i+1)*T_in/T_out)): adaptive_avg_pool1d

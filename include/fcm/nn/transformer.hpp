@@ -11,6 +11,7 @@
 // only when forward gets an Rng; nullptr is evaluation mode.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -22,7 +23,7 @@
 
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct TransformerLayerConfig {
   Index dim = 0;

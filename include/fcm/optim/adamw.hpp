@@ -9,6 +9,7 @@
 // its bias correction afresh.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -18,7 +19,7 @@
 #include <string>
 #include <unordered_set>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct AdamWConfig {
   double lr = 1e-3;

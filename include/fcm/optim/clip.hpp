@@ -4,13 +4,14 @@
 // out a parameter whose .grad is None. The norm is accumulated in double whatever T is.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <cmath>
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // L2 norm of all trainable gradients taken together, as if concatenated into one vector.
 template <class T, class M>

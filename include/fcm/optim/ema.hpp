@@ -7,6 +7,7 @@
 // equal to its value (copied, not averaged, so it is bit-exact) since nothing trains it.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -15,7 +16,7 @@
 #include <string>
 #include <unordered_set>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 template <class T>
 class Ema {

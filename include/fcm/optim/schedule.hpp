@@ -10,13 +10,14 @@
 // W = 0 means no warmup (lr(0) = base_lr). Requires 0 <= W <= S, S > 0, base_lr >= 0, min_lr >= 0.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/tensor.hpp"
 
 #include <cmath>
 #include <cstdint>
 #include <string>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct WarmupCosineConfig {
   double base_lr = 1e-4;

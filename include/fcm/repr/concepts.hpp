@@ -7,6 +7,7 @@
 // T is the scalar (float or double); Matrix<T> rows are latent frames [B*n, D] with an fcm::Padding.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -15,7 +16,7 @@
 #include <type_traits>
 #include <utility>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // Loss weights a representation's backward applies to its regularisers (appendix E.1: commit 0.01).
 struct LossWeights {

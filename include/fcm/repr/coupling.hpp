@@ -11,6 +11,7 @@
 // ConcatCoupling is the parameter-free z = [z_q | z_c]. docs/repr.md.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/nn/mlp.hpp"
@@ -19,7 +20,7 @@
 #include <string>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // What every coupling's backward returns.
 template <class T>

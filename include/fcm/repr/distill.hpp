@@ -14,6 +14,7 @@
 // are recorded in docs/repr.md, "Multi-view distillation".
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -30,7 +31,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // ---------------------------------------------------------------------------------------------------------
 // Views

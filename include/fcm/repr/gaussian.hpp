@@ -7,6 +7,7 @@
 // Padded rows of z_c, mu and logvar are exactly zero and their rows of dh are zero. docs/repr.md.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -16,7 +17,7 @@
 #include <string>
 #include <utility>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 struct GaussianBranchConfig {
   Index in = 256;            // d_model of the encoder

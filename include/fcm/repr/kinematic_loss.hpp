@@ -20,6 +20,7 @@
 // The gradient is always w.r.t. the predicted normalised features; the target is a constant.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/motion/features.hpp"
@@ -31,7 +32,7 @@
 #include <string>
 #include <utility>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 enum class ReconstructionKind {
   Mse,       // eq. (25): mean squared error

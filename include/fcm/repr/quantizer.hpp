@@ -17,6 +17,7 @@
 // visit_parameters still names them for checkpoints (and the model EMA copies them verbatim).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -31,7 +32,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // When dead codes (EMA count < dead_threshold) are replaced by random batch vectors.
 enum class DeadCodeReset {

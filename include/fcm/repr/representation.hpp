@@ -12,6 +12,7 @@
 // and padded rows of dh are 0. The Rng, when given, is handed to the quantiser first, then the latent branch.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -77,7 +78,7 @@
   static_assert(std::is_same_v<typename ::fcm::detail::scalar_or<X, T>::type, T>,                                  \
                 WHO ": every component must use the same scalar type T (all float or all double)")
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // What a representation without one of the branches reports in its place.
 struct NoQuantizer {};

@@ -11,6 +11,7 @@
 // output in a padded batch equals its output alone.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -25,7 +26,7 @@
 #include <string>
 #include <vector>
 
-namespace fcm {
+namespace fcm::inline FCM_ABI {
 
 // ---------------------------------------------------------------------------------------------------------
 // SkipTransformer: MLD's SkipTransformerEncoder (U-Net-like long skips) with pre-LN layers.

@@ -8,6 +8,7 @@
 //     backward must not change the result (what teacher/student views and CFG need).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -19,7 +20,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm::testing {
+namespace fcm::inline FCM_ABI::testing {
 
 struct GradCheckOptions {
   double eps = 1e-6;           // central-difference step

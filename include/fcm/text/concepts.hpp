@@ -10,6 +10,7 @@
 // check_trainable_text_encoder<E>() instead stop the build with one sentence naming the first missing member.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -19,7 +20,7 @@
 #include <type_traits>
 #include <vector>
 
-namespace fcm::text {
+namespace fcm::inline FCM_ABI::text {
 
 // Token features of a batch of captions: sample b owns rows b*L .. b*L + pad.length(b) - 1 of `features`
 // (L = pad.time), every sample has at least one valid token, and padded rows are exactly 0.

@@ -14,6 +14,7 @@
 // width or a NaN stops the run at start-up, not hours into training.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
@@ -29,7 +30,7 @@
 #include <string>
 #include <vector>
 
-namespace fcm::text {
+namespace fcm::inline FCM_ABI::text {
 
 inline constexpr const char* precomputed_format_name = "fcm-text-features";
 inline constexpr int precomputed_format_version = 1;

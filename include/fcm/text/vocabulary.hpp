@@ -19,6 +19,7 @@
 // classifier-free guidance zeroes the features instead of encoding an empty caption.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
@@ -34,7 +35,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm::text {
+namespace fcm::inline FCM_ABI::text {
 
 namespace detail {
 

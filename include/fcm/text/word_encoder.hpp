@@ -15,6 +15,7 @@
 // embedding learns "some word" and a user's unseen word at inference is not an untrained random vector.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -29,7 +30,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm::text {
+namespace fcm::inline FCM_ABI::text {
 
 // Small defaults for a CPU: the flow head's text_dim must equal dim (the paper's T5-base gives 768).
 struct WordTextEncoderConfig {

@@ -12,6 +12,7 @@
 // and non-trainable, so a checkpoint of the module holds it and AdamW skips it).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
@@ -25,7 +26,7 @@
 #include <string>
 #include <type_traits>
 
-namespace fcm::train {
+namespace fcm::inline FCM_ABI::train {
 
 template <class R>
 typename R::Config representation_config(const ModelConfig& m) {

@@ -27,6 +27,7 @@
 // has a latent branch (hybrid, latent); the token representation has none, so it trains without it.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/io/atomic_file.hpp"
@@ -41,7 +42,7 @@
 #include <string>
 #include <vector>
 
-namespace fcm::train {
+namespace fcm::inline FCM_ABI::train {
 
 enum class RepresentationKind { Hybrid, Latent, Token };
 

@@ -26,6 +26,7 @@
 // inference needs, and a resumed run restores the teacher bit-exactly.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -38,7 +39,7 @@
 #include <string>
 #include <vector>
 
-namespace fcm::train {
+namespace fcm::inline FCM_ABI::train {
 
 // A representation whose latent branch exposes its mu head (Hybrid, LatentOnly with GaussianBranch).
 template <class R>

@@ -17,6 +17,7 @@
 // log.csv. Resume is bit-exact like stages 1-2: step s uses its own seeded Rng and batch.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
@@ -47,7 +48,7 @@
 #include <string>
 #include <vector>
 
-namespace fcm::train {
+namespace fcm::inline FCM_ABI::train {
 
 // Every caption variant of every clip of a source: the text the vocabulary is built from.
 template <class Source>

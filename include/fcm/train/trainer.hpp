@@ -18,6 +18,7 @@
 //                          projection heads, the centre); metadata step, stage. Not needed for inference.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
@@ -44,7 +45,7 @@
 #include <tuple>
 #include <vector>
 
-namespace fcm::train {
+namespace fcm::inline FCM_ABI::train {
 
 struct StepRecord {
   std::int64_t step = 0;  // 1-based: the number of optimiser steps taken after this one

@@ -32,6 +32,7 @@
 // (W/2 + f x/z, H/2 - f y/z), f = (H/2) / tan(fov_y/2). Segments are clipped at z = 0.05 m.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -41,7 +42,7 @@
 #include <string_view>
 #include <vector>
 
-namespace fcm::viz {
+namespace fcm::inline FCM_ABI::viz {
 
 struct HtmlViewerOptions {
   std::string caption;                 // shown above the figure (HTML-escaped)
