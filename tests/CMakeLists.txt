@@ -48,6 +48,10 @@ fcm_add_failtest(not_a_module "this type is not a module: it must provide")
 find_program(FCM_SYSTEM_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
 if(FCM_SYSTEM_PYTHON)
   add_test(NAME parity_fixtures_fresh COMMAND ${FCM_SYSTEM_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/parity/check_fresh.py)
+  # docs/map.md cites files and symbols with line anchors: all must exist and point at the definitions.
+  add_test(NAME docs_map_anchors COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/scripts/check-map.py)
+  # The ABI namespace and no leaking macros, in every header.
+  add_test(NAME header_rules COMMAND ${FCM_SYSTEM_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/structure/check_headers.py)
 endif()
 
 # catch_discover_tests passes each name to the executable as a test spec: '[' starts a tag and ';' splits
