@@ -6,6 +6,7 @@
 #include "fcm/nn/conv1d.hpp"
 #include "fcm/nn/dropout.hpp"
 #include "fcm/nn/embedding.hpp"
+#include "fcm/nn/gru.hpp"
 #include "fcm/nn/linear.hpp"
 #include "fcm/nn/loss.hpp"
 #include "fcm/nn/mlp.hpp"
