@@ -190,7 +190,7 @@ void BM_FlowBlockOp(benchmark::State& state) {
   const auto& sa = static_cast<const fcm::MultiHeadAttention<float>&>(blk.self_attn());
   const auto& ca = static_cast<const fcm::MultiHeadAttention<float>&>(blk.cross_attn());
   const auto& mlp = static_cast<const fcm::Mlp<float>&>(blk.mlp());
-  auto gate = [&](Index c0, Index nc) { fcm::detail::add_gated(h, ws.u, kFrames, mod, 0, 2 * d, c0, nc); };
+  const fcm::FlowBlockPass<float> pass{h, pad, mod, 0, kv, 0, ws, par, pk};  // add_gated_by_chunk(2): SA's gate
   double flops = 0;
   for (auto _ : state) {
     switch (op) {
@@ -203,14 +203,14 @@ void BM_FlowBlockOp(benchmark::State& state) {
           sa.v_proj().forward_columns(ws.a, pk.sa_v, ws.v, c0, nc);
         });
         break;
-      case kSelfAttend: fcm::detail::attend_heads<float>(par, sa, ws, pad, ws.k, ws.v, pad, nullptr); break;
-      case kOutProjGate: fcm::detail::project_out_into(par, sa, pk.sa_out, ws, pad, pad, gate); break;
+      case kSelfAttend: pass.attend(sa, ws.k, ws.v, pad, nullptr, 0); break;
+      case kOutProjGate: pass.project_out(sa, pk.sa_out, pad, 0, pass.add_gated_by_chunk(2)); break;
       case kCrossQProj:
         fcm::detail::split_columns(par, d, [&](Index c0, Index nc, int) {
           ca.q_proj().forward_columns(ws.a, pk.ca_q, ws.q, c0, nc);
         });
         break;
-      case kCrossAttend: fcm::detail::attend_heads<float>(par, ca, ws, pad, kv.k, kv.v, kv.kpad, nullptr); break;
+      case kCrossAttend: pass.attend(ca, kv.k, kv.v, kv.kpad, nullptr, 0); break;
       case kFc1Gelu:
         fcm::detail::split_columns(par, hidden, [&](Index c0, Index nc, int) {
           mlp.fc1().forward_columns(ws.a, pk.fc1, ws.hidden, c0, nc);
@@ -220,7 +220,7 @@ void BM_FlowBlockOp(benchmark::State& state) {
       case kFc2Gate:
         fcm::detail::split_columns(par, d, [&](Index c0, Index nc, int) {
           mlp.fc2().forward_columns(ws.hidden, pk.fc2, ws.u, c0, nc);
-          gate(c0, nc);
+          pass.add_gated_by_chunk(2)(c0, nc);
         });
         break;
       case kBlock:

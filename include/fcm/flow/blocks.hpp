@@ -1,5 +1,7 @@
 // The two conditional transformer blocks of the flow head (paper Figure 3; equations in docs/flow.md).
 //
+// Both are three residual branches (self-attention, cross-attention to the text memory, MLP), each reading a
+// LayerNorm of the residual stream; FlowBlockBase holds what they share, and each block only where c enters:
 //   OrbitBlock: time and text enter separately. The combined condition c modulates every sub-block through
 //     adaLN-Zero (9 chunks from c: shift/scale/gate for self-attention, cross-attention and MLP); the text
 //     token memory enters through cross-attention; both attentions use QK RMSNorm.
@@ -35,24 +37,18 @@
 
 namespace fcm {
 
-// Both configs have the same fields so FlowTransformer can fill either; only the qk_norm default differs.
-struct OrbitBlockConfig {
+// Both blocks' configs have the same fields, so FlowTransformer can fill either; only the qk_norm default differs.
+template <bool QkNormByDefault>
+struct FlowBlockConfig {
   Index dim = 512;
   Index heads = 8;
   Index mlp_hidden = 0;  // 0 = 4 * dim
   double dropout = 0.1;
-  bool qk_norm = true;   // the Orbit block's stability device (paper E.4)
+  bool qk_norm = QkNormByDefault;
   double norm_eps = 1e-6;
 };
-
-struct NovaBlockConfig {
-  Index dim = 512;
-  Index heads = 8;
-  Index mlp_hidden = 0;  // 0 = 4 * dim
-  double dropout = 0.1;
-  bool qk_norm = false;  // the paper gives QK normalisation to the Orbit block only
-  double norm_eps = 1e-6;
-};
+using OrbitBlockConfig = FlowBlockConfig<true>;   // QK-norm: the Orbit block's stability device (paper E.4)
+using NovaBlockConfig = FlowBlockConfig<false>;   // the paper gives QK normalisation to the Orbit block only
 
 namespace detail {
 
@@ -73,19 +69,39 @@ Config validated_flow_block(const char* block, Config cfg) {
   return cfg;
 }
 
-// x [B*n, dim] with pad, c [B, dim]
-inline void check_flow_block_inputs(const std::string& what, Index rows, Index cols, const Padding& pad, Index c_rows,
-                                    Index c_cols, Index dim) {
-  require_shape(what + " x", rows, cols, -1, dim);
-  pad.check_rows(what + " x", rows);
-  require_shape(what + " c (one row per sample)", c_rows, c_cols, pad.batch, dim);
-}
-
 template <class T>
 Matrix<T> maybe_dropout(const Dropout<T>& drop, Matrix<T> x, Rng* rng, typename Dropout<T>::Context* ctx) {
   if (rng && drop.p() > 0.0) return drop.forward(x, *rng, ctx);
   if (ctx) ctx->mask.resize(0, 0);  // backward is then the identity
   return x;
+}
+
+// f(c0, nc, thread) over [0, cols) in runs of 32 columns (the packed kernel's panel), one run per thread.
+template <class F>
+void split_columns(const ForkJoin& par, Index cols, F&& f) {
+  constexpr Index kUnit = kPanelWidth;
+  par.split((cols + kUnit - 1) / kUnit, [&](Index b, Index e, int thread) {
+    const Index c0 = b * kUnit, c1 = std::min(e * kUnit, cols);
+    f(c0, c1 - c0, thread);
+  });
+}
+
+// a = mod(LN(h), shift, scale) row by row, shift/scale = columns [shift_col, +d) / [scale_col, +d) of rows
+// m0 + b of `mod` (sample b); without `mod`, a = LN(h). Same arithmetic as modulate(norm.forward(h), ...).
+template <class T>
+void norm_modulate_rows(const ForkJoin& par, const LayerNorm<T>& norm, const Matrix<T>& h, Matrix<T>& a, Index time,
+                        const Matrix<T>* mod, Index m0, Index shift_col, Index scale_col) {
+  const Index d = h.cols();
+  par.split(h.rows(), [&](Index r0, Index r1, int) {
+    norm.forward_rows(h, a, r0, r1 - r0);
+    if (!mod) return;
+    for (Index r = r0; r < r1; ++r) {
+      const Index b = m0 + r / time;
+      a.row(r) = ((a.row(r).array() * (mod->row(b).segment(scale_col, d).array() + T(1))) +
+                  mod->row(b).segment(shift_col, d).array())
+                     .matrix();
+    }
+  });
 }
 
 }  // namespace detail
@@ -117,178 +133,159 @@ struct FlowBlockPacked {
   PackedWeight<T> sa_q, sa_k, sa_v, sa_out, ca_q, ca_out, fc1, fc2;
 };
 
-namespace detail {
-
+// One block evaluation on the sampling path and what all its branches read: the residual stream h, rows m0..
+// of the adaLN outputs `mod` (sample b of h uses row m0 + b), the text K/V (h's samples are samples
+// kv_sample0.. of kv's batch: a thread's share of the batch), the workspace, the threads and the packed weights.
+// A branch is input() into ws.a, then one sub-layer into ws.u, whose epilogue(c0, nc) adds the columns
+// [c0, c0+nc) of ws.u into h on the thread that computed them, so the add needs no second pass over memory.
 template <class T>
-FlowBlockPacked<T> pack_block(const MultiHeadAttention<T>& sa, const MultiHeadAttention<T>& ca, const Mlp<T>& mlp) {
-  return {sa.q_proj().pack(), sa.k_proj().pack(), sa.v_proj().pack(), sa.out_proj().pack(),
-          ca.q_proj().pack(),  ca.out_proj().pack(), mlp.fc1().pack(),  mlp.fc2().pack()};
-}
+struct FlowBlockPass {
+  using Attention = MultiHeadAttention<T>;
 
-// f(c0, nc, thread) over [0, cols) in runs of 32 columns (the packed kernel's panel), one run per thread.
-template <class F>
-void split_columns(const ForkJoin& par, Index cols, F&& f) {
-  constexpr Index kUnit = kPanelWidth;
-  par.split((cols + kUnit - 1) / kUnit, [&](Index b, Index e, int thread) {
-    const Index c0 = b * kUnit, c1 = std::min(e * kUnit, cols);
-    f(c0, c1 - c0, thread);
-  });
-}
+  Matrix<T>& h;
+  const Padding& pad;
+  const Matrix<T>& mod;
+  Index m0;
+  const typename Attention::KvCache& kv;
+  Index kv_sample0;
+  FlowBlockWorkspace<T>& ws;
+  const ForkJoin& par;
+  const FlowBlockPacked<T>& pk;
 
-// a = mod(LN(h), shift, scale) row by row, shift/scale = columns [shift_col, +d) / [scale_col, +d) of rows
-// m0 + b of `mod` (sample b); without `mod`, a = LN(h). Same arithmetic as modulate(norm.forward(h), ...).
-template <class T>
-void norm_modulate_rows(const ForkJoin& par, const LayerNorm<T>& norm, const Matrix<T>& h, Matrix<T>& a, Index time,
-                        const Matrix<T>* mod, Index m0, Index shift_col, Index scale_col) {
-  const Index d = h.cols();
-  par.split(h.rows(), [&](Index r0, Index r1, int) {
-    norm.forward_rows(h, a, r0, r1 - r0);
-    if (!mod) return;
-    for (Index r = r0; r < r1; ++r) {
-      const Index b = m0 + r / time;
-      a.row(r) = ((a.row(r).array() * (mod->row(b).segment(scale_col, d).array() + T(1))) +
-                  mod->row(b).segment(shift_col, d).array())
-                     .matrix();
-    }
-  });
-}
+  // ws.a = LN(h), or mod(LN(h), shift, scale) with shift/scale = the adaLN chunks shift_chunk/scale_chunk.
+  void input(const LayerNorm<T>& norm) const {
+    detail::norm_modulate_rows<T>(par, norm, h, ws.a, pad.time, nullptr, 0, 0, 0);
+  }
+  void input(const LayerNorm<T>& norm, Index shift_chunk, Index scale_chunk) const {
+    detail::norm_modulate_rows(par, norm, h, ws.a, pad.time, &mod, m0, shift_chunk * h.cols(), scale_chunk * h.cols());
+  }
 
-// ws.o = the heads' attention outputs for queries ws.q (QK-normed here) against keys k / values v; rows
-// without output (padded queries, samples without keys) exactly 0. k_to_norm: the k that still needs its
-// QK-norm, head by head as it is used (self-attention), else nullptr. Query sample b uses key sample ks0 + b
-// (a thread running samples ks0.. of the batch against the whole batch's cached K/V).
-template <class T>
-void attend_heads(const ForkJoin& par, const MultiHeadAttention<T>& attn, FlowBlockWorkspace<T>& ws,
-                  const Padding& qpad, const Matrix<T>& k, const Matrix<T>& v, const Padding& kpad,
-                  Matrix<T>* k_to_norm, Index ks0 = 0) {
-  const Index heads = attn.config().heads, hd = attn.head_dim();
-  par.split(qpad.batch * heads, [&](Index t0, Index t1, int thread) {
-    auto& s = ws.scores[static_cast<size_t>(thread)];
-    auto& red = ws.red[static_cast<size_t>(thread)];
-    for (Index task = t0; task < t1; ++task) {
-      const Index b = task / heads, h = task % heads, kb = ks0 + b;
-      const Index lq = qpad.length(b), lk = kpad.length(kb);
-      const Index live = lk == 0 ? 0 : lq;
-      if (live > 0) {
-        attn.q_head_norm(ws.q, b * qpad.time, lq, h);
-        if (k_to_norm) attn.k_head_norm(*k_to_norm, kb * kpad.time, lk, h);
-        attn.attend_head(ws.q, k, v, b * qpad.time, lq, kb * kpad.time, lk, h, ws.o, s, red);
+  // ws.u = SelfAttn(ws.a), then epilogue per column run.
+  template <class Epilogue>
+  void self_attention(const Attention& attn, Epilogue&& epilogue) const {
+    detail::split_columns(par, ws.a.cols(), [&](Index c0, Index nc, int) {
+      attn.q_proj().forward_columns(ws.a, pk.sa_q, ws.q, c0, nc);
+      attn.k_proj().forward_columns(ws.a, pk.sa_k, ws.k, c0, nc);
+      attn.v_proj().forward_columns(ws.a, pk.sa_v, ws.v, c0, nc);
+    });
+    attend(attn, ws.k, ws.v, pad, &ws.k, 0);
+    project_out(attn, pk.sa_out, pad, 0, epilogue);
+  }
+
+  // ws.u = CrossAttn(ws.a) against the cached text K/V, then epilogue per column run.
+  template <class Epilogue>
+  void cross_attention(const Attention& attn, Epilogue&& epilogue) const {
+    detail::split_columns(par, ws.a.cols(), [&](Index c0, Index nc, int) {
+      attn.q_proj().forward_columns(ws.a, pk.ca_q, ws.q, c0, nc);
+    });
+    attend(attn, kv.k, kv.v, kv.kpad, nullptr, kv_sample0);
+    project_out(attn, pk.ca_out, kv.kpad, kv_sample0, epilogue);
+  }
+
+  // ws.u = Mlp(ws.a), GELU applied by the thread that computed each hidden column run; then epilogue.
+  template <class Epilogue>
+  void mlp(const Mlp<T>& mlp, Epilogue&& epilogue) const {
+    detail::split_columns(par, ws.hidden.cols(), [&](Index c0, Index nc, int) {
+      mlp.fc1().forward_columns(ws.a, pk.fc1, ws.hidden, c0, nc);
+      mlp.activation().forward_inplace(ws.hidden.middleCols(c0, nc));
+    });
+    detail::split_columns(par, ws.u.cols(), [&](Index c0, Index nc, int) {
+      mlp.fc2().forward_columns(ws.hidden, pk.fc2, ws.u, c0, nc);
+      epilogue(c0, nc);
+    });
+  }
+
+  // The epilogues: h += u; h += gate * u with one learned gate row [1, d]; h += g_b * u with g_b the adaLN
+  // chunk gate_chunk of sample b.
+  auto add() const { return [this](Index c0, Index nc) { h.middleCols(c0, nc) += ws.u.middleCols(c0, nc); }; }
+  auto add_gated(const Matrix<T>& gate) const {
+    return [this, &gate](Index c0, Index nc) {
+      h.middleCols(c0, nc).array() += ws.u.middleCols(c0, nc).array().rowwise() * gate.row(0).segment(c0, nc).array();
+    };
+  }
+  auto add_gated_by_chunk(Index gate_chunk) const {
+    return [this, gate_col = gate_chunk * h.cols()](Index c0, Index nc) {
+      const Index time = pad.time;
+      for (Index b = 0; b * time < h.rows(); ++b)
+        h.block(b * time, c0, time, nc).array() +=
+            ws.u.block(b * time, c0, time, nc).array().rowwise() * mod.row(m0 + b).segment(gate_col + c0, nc).array();
+    };
+  }
+
+  // ws.o = the heads' attention outputs for queries ws.q (QK-normed here) against keys k / values v; rows
+  // without output (padded queries, samples without keys) exactly 0. k_to_norm: the k that still needs its
+  // QK-norm, head by head as it is used (self-attention), else nullptr. Query sample b uses key sample ks0 + b.
+  void attend(const Attention& attn, const Matrix<T>& k, const Matrix<T>& v, const Padding& kpad, Matrix<T>* k_to_norm,
+              Index ks0) const {
+    const Index heads = attn.config().heads, hd = attn.head_dim();
+    par.split(pad.batch * heads, [&](Index t0, Index t1, int thread) {
+      auto& s = ws.scores[static_cast<size_t>(thread)];
+      auto& red = ws.red[static_cast<size_t>(thread)];
+      for (Index task = t0; task < t1; ++task) {
+        const Index b = task / heads, hh = task % heads, kb = ks0 + b;
+        const Index lq = pad.length(b), lk = kpad.length(kb);
+        const Index live = lk == 0 ? 0 : lq;
+        if (live > 0) {
+          attn.q_head_norm(ws.q, b * pad.time, lq, hh);
+          if (k_to_norm) attn.k_head_norm(*k_to_norm, kb * kpad.time, lk, hh);
+          attn.attend_head(ws.q, k, v, b * pad.time, lq, kb * kpad.time, lk, hh, ws.o, s, red);
+        }
+        if (live < pad.time) ws.o.block(b * pad.time + live, hh * hd, pad.time - live, hd).setZero();
       }
-      if (live < qpad.time) ws.o.block(b * qpad.time + live, h * hd, qpad.time - live, hd).setZero();
-    }
-  });
-}
+    });
+  }
 
-// ws.u = out_proj(ws.o) with the silent rows zeroed, column run by column run; then epilogue(c0, nc) on the
-// same columns by the same thread (the gated residual add), so the two need no second pass over memory.
-template <class T, class Epilogue>
-void project_out_into(const ForkJoin& par, const MultiHeadAttention<T>& attn, const PackedWeight<T>& w_out,
-                      FlowBlockWorkspace<T>& ws, const Padding& qpad, const Padding& kpad, Epilogue&& epilogue,
-                      Index ks0 = 0) {
-  split_columns(par, ws.u.cols(), [&](Index c0, Index nc, int) {
-    attn.out_proj().forward_columns(ws.o, w_out, ws.u, c0, nc);
-    for (Index b = 0; b < qpad.batch; ++b) {
-      const Index from = kpad.length(ks0 + b) == 0 ? 0 : qpad.length(b);
-      if (from < qpad.time) ws.u.block(b * qpad.time + from, c0, qpad.time - from, nc).setZero();
-    }
-    epilogue(c0, nc);
-  });
-}
+  // ws.u = out_proj(ws.o) with the silent rows zeroed, column run by column run, then epilogue on the same run.
+  template <class Epilogue>
+  void project_out(const Attention& attn, const PackedWeight<T>& w_out, const Padding& kpad, Index ks0,
+                   Epilogue&& epilogue) const {
+    detail::split_columns(par, ws.u.cols(), [&](Index c0, Index nc, int) {
+      attn.out_proj().forward_columns(ws.o, w_out, ws.u, c0, nc);
+      for (Index b = 0; b < pad.batch; ++b) {
+        const Index from = kpad.length(ks0 + b) == 0 ? 0 : pad.length(b);
+        if (from < pad.time) ws.u.block(b * pad.time + from, c0, pad.time - from, nc).setZero();
+      }
+      epilogue(c0, nc);
+    });
+  }
+};
 
-// u = SelfAttn(ws.a) then epilogue per column run.
-template <class T, class Epilogue>
-void self_attention_infer(const ForkJoin& par, const MultiHeadAttention<T>& attn, const FlowBlockPacked<T>& pk,
-                          FlowBlockWorkspace<T>& ws, const Padding& pad, Epilogue&& epilogue) {
-  split_columns(par, ws.a.cols(), [&](Index c0, Index nc, int) {
-    attn.q_proj().forward_columns(ws.a, pk.sa_q, ws.q, c0, nc);
-    attn.k_proj().forward_columns(ws.a, pk.sa_k, ws.k, c0, nc);
-    attn.v_proj().forward_columns(ws.a, pk.sa_v, ws.v, c0, nc);
-  });
-  attend_heads(par, attn, ws, pad, ws.k, ws.v, pad, &ws.k);
-  project_out_into(par, attn, pk.sa_out, ws, pad, pad, std::forward<Epilogue>(epilogue));
-}
-
-// u = CrossAttn(ws.a) against the cached text K/V, then epilogue per column run.
-template <class T, class Epilogue>
-void cross_attention_infer(const ForkJoin& par, const MultiHeadAttention<T>& attn, const FlowBlockPacked<T>& pk,
-                           FlowBlockWorkspace<T>& ws, const Padding& pad,
-                           const typename MultiHeadAttention<T>::KvCache& kv, Index ks0, Epilogue&& epilogue) {
-  split_columns(par, ws.a.cols(), [&](Index c0, Index nc, int) {
-    attn.q_proj().forward_columns(ws.a, pk.ca_q, ws.q, c0, nc);
-  });
-  attend_heads<T>(par, attn, ws, pad, kv.k, kv.v, kv.kpad, nullptr, ks0);
-  project_out_into(par, attn, pk.ca_out, ws, pad, kv.kpad, std::forward<Epilogue>(epilogue), ks0);
-}
-
-// u = Mlp(ws.a), GELU applied by the thread that computed each hidden column run; then epilogue.
-template <class T, class Epilogue>
-void mlp_infer(const ForkJoin& par, const Mlp<T>& mlp, const FlowBlockPacked<T>& pk, FlowBlockWorkspace<T>& ws,
-               Epilogue&& epilogue) {
-  split_columns(par, ws.hidden.cols(), [&](Index c0, Index nc, int) {
-    mlp.fc1().forward_columns(ws.a, pk.fc1, ws.hidden, c0, nc);
-    mlp.activation().forward_inplace(ws.hidden.middleCols(c0, nc));
-  });
-  split_columns(par, ws.u.cols(), [&](Index c0, Index nc, int) {
-    mlp.fc2().forward_columns(ws.hidden, pk.fc2, ws.u, c0, nc);
-    epilogue(c0, nc);
-  });
-}
-
-// h[:, c0 .. c0+nc) += g_b * u (g = columns [gate_col + c0, +nc) of row m0 + b of mod), sample by sample.
+// What a training forward keeps for backward in both blocks; each block's Context adds its own parts.
 template <class T>
-void add_gated(Matrix<T>& h, const Matrix<T>& u, Index time, const Matrix<T>& mod, Index m0, Index gate_col, Index c0,
-               Index nc) {
-  for (Index b = 0; b * time < h.rows(); ++b)
-    h.block(b * time, c0, time, nc).array() +=
-        u.block(b * time, c0, time, nc).array().rowwise() * mod.row(m0 + b).segment(gate_col + c0, nc).array();
-}
+struct FlowBlockContext {
+  Padding pad;
+  typename AdaLnModulation<T>::Context adaln;
+  typename MultiHeadAttention<T>::Context self_attn, cross_attn;
+  typename Mlp<T>::Context mlp;
+};
 
-}  // namespace detail
-
-// ---------------------------------------------------------------------------------------------------------
-
-template <class T>
-class OrbitBlock {
+// The layers and the interface both blocks share (CRTP). Block supplies kName, its own layers, and
+//   branches(h, pad, c, rng, ctx, cross)   h <- the block's branches of h (training / evaluation), where
+//                                          cross(q, attention_ctx) is the cross-attention to the text
+//   backward_branches(ctx, grads)          grads.dx: from the output's gradient to the input's; fills dc, dmemory
+//   infer_branches(const FlowBlockPass&)   the same branches on the sampling path
+//   visit_parameters(f, prefix)            (the order and names of checkpoints)
+// adaln_ has Block's number of chunks (columns [i*d, +d) of its output are chunk i).
+template <class Block, class T, class Cfg, class Ctx>
+class FlowBlockBase {
  public:
   using Scalar = T;
-  using Config = OrbitBlockConfig;
+  using Config = Cfg;
+  using Context = Ctx;
   using Attention = MultiHeadAttention<T>;
   using KvCache = typename Attention::KvCache;
 
-  // One adaLN-modulated, gated residual branch.
-  struct BranchContext {
-    typename LayerNorm<T>::Context norm;
-    ModulateContext<T> mod;
-    typename Dropout<T>::Context drop;
-    GateContext<T> gate;
-  };
-  struct Context {
-    Padding pad;
-    typename AdaLnModulation<T>::Context adaln;
-    BranchContext sa, ca, ff;
-    typename Attention::Context self_attn, cross_attn;
-    typename Mlp<T>::Context mlp;
-  };
   struct InputGrads {
     Matrix<T> dx;       // [B*n, dim]
     Matrix<T> dc;       // [B, dim]
     Matrix<T> dmemory;  // [B*L, dim]
   };
 
-  OrbitBlock() = default;
-  explicit OrbitBlock(const OrbitBlockConfig& cfg)
-      : cfg_(detail::validated_flow_block("OrbitBlock", cfg)),
-        adaln_(AdaLnModulationConfig{cfg_.dim, cfg_.dim, 9}),
-        norm_(LayerNormConfig{cfg_.dim, false, cfg_.norm_eps}),
-        self_attn_(AttentionConfig{cfg_.dim, cfg_.heads, 0, cfg_.qk_norm}),
-        cross_attn_(AttentionConfig{cfg_.dim, cfg_.heads, 0, cfg_.qk_norm}),
-        mlp_(MlpConfig{cfg_.dim, cfg_.mlp_hidden, cfg_.dim}),
-        drop_(cfg_.dropout) {}
-
   // x [B*n, dim], c [B, dim], memory [B*L, dim] -> [B*n, dim], padded rows 0.
   Matrix<T> forward(const Matrix<T>& x, const Padding& pad, const Matrix<T>& c, const Matrix<T>& memory,
                     const Padding& text_pad, Rng* rng = nullptr, Context* ctx = nullptr) const {
-    detail::check_flow_block_inputs("OrbitBlock.forward", x.rows(), x.cols(), pad, c.rows(), c.cols(), cfg_.dim);
+    check_inputs(".forward", x, pad, c);
+    if (ctx) ctx->pad = pad;
     return run(x, pad, c, rng, ctx, [&](const Matrix<T>& q, typename Attention::Context* actx) {
       return cross_attn_.forward(q, pad, memory, text_pad, actx);
     });
@@ -301,19 +298,23 @@ class OrbitBlock {
 
   // Inference: equals forward(x, pad, c, memory, kv.kpad) without dropout, using the cached K/V.
   Matrix<T> forward_cached(const Matrix<T>& x, const Padding& pad, const Matrix<T>& c, const KvCache& kv) const {
-    detail::check_flow_block_inputs("OrbitBlock.forward_cached", x.rows(), x.cols(), pad, c.rows(), c.cols(), cfg_.dim);
+    check_inputs(".forward_cached", x, pad, c);
     return run(x, pad, c, nullptr, nullptr, [&](const Matrix<T>& q, typename Attention::Context*) {
       return cross_attn_.forward_cached(q, pad, kv);
     });
   }
 
-  // c [B, dim] -> the adaLN output [B, 9*dim] that infer() takes (rows of any batch of conditions).
+  // c [B, dim] -> the adaLN output [B, chunks*dim] that infer() takes (rows of any batch of conditions).
   Matrix<T> modulation(const Matrix<T>& c) const { return adaln_.forward(c); }
   void modulation_into(const Matrix<T>& silu_c, Matrix<T>& out) const { adaln_.forward_activated_into(silu_c, out); }
   Index modulation_width() const { return adaln_.out_width(); }
 
   // Packed copies of the latent-side weights for infer() (valid until the weights change).
-  FlowBlockPacked<T> pack_weights() const { return detail::pack_block(self_attn_, cross_attn_, mlp_); }
+  FlowBlockPacked<T> pack_weights() const {
+    const Attention &sa = self_attn_, &ca = cross_attn_;
+    return {sa.q_proj().pack(), sa.k_proj().pack(), sa.v_proj().pack(), sa.out_proj().pack(),
+            ca.q_proj().pack(), ca.out_proj().pack(), mlp_.fc1().pack(),  mlp_.fc2().pack()};
+  }
 
   // The sampling path: h [B*n, dim] <- forward_cached(h, pad, c, kv), where rows m0 .. m0+B-1 of `mod` are
   // modulation(c). Writes only into h and ws; the work of each step is split between par's threads.
@@ -323,38 +324,91 @@ class OrbitBlock {
              FlowBlockWorkspace<T>& ws, const ForkJoin& par, const FlowBlockPacked<T>* packed = nullptr,
              Index kv_sample0 = 0) const {
     static const FlowBlockPacked<T> none{};
-    const FlowBlockPacked<T>& pk = packed ? *packed : none;
-    const Index d = cfg_.dim, time = pad.time;
-    auto gated = [&](Index i) {
-      return [&, i](Index c0, Index nc) { detail::add_gated(h, ws.u, time, mod, m0, (3 * i + 2) * d, c0, nc); };
-    };
-    detail::norm_modulate_rows(par, norm_, h, ws.a, time, &mod, m0, 0, d);
-    detail::self_attention_infer(par, self_attn_, pk, ws, pad, gated(0));
-    detail::norm_modulate_rows(par, norm_, h, ws.a, time, &mod, m0, 3 * d, 4 * d);
-    detail::cross_attention_infer(par, cross_attn_, pk, ws, pad, kv, kv_sample0, gated(1));
-    detail::norm_modulate_rows(par, norm_, h, ws.a, time, &mod, m0, 6 * d, 7 * d);
-    detail::mlp_infer(par, mlp_, pk, ws, gated(2));
+    block().infer_branches(FlowBlockPass<T>{h, pad, mod, m0, kv, kv_sample0, ws, par, packed ? *packed : none});
     zero_padding(h, pad);
   }
 
   // dy [B*n, dim] -> {dx, dc, dmemory}; accumulates the parameter gradients.
   InputGrads backward(const Context& ctx, const Matrix<T>& dy) {
-    require_shape("OrbitBlock.backward gradient", dy.rows(), dy.cols(), ctx.pad.rows(), cfg_.dim);
+    require_shape(std::string(Block::kName) + ".backward gradient", dy.rows(), dy.cols(), ctx.pad.rows(), cfg_.dim);
     InputGrads r;
-    Matrix<T> dh = dy;
-    zero_padding(dh, ctx.pad);  // padded outputs are constant 0
-    Matrix<T> dmod;             // [B, 9*dim]
-    branch_backward(dh, dmod, 2, ctx.ff, [&](const Matrix<T>& g) { return mlp_.backward(ctx.mlp, g); });
-    branch_backward(dh, dmod, 1, ctx.ca, [&](const Matrix<T>& g) {
-      auto a = cross_attn_.backward(ctx.cross_attn, g);
-      r.dmemory = std::move(a.dmemory);
-      return std::move(a.dx);
-    });
-    branch_backward(dh, dmod, 0, ctx.sa, [&](const Matrix<T>& g) { return self_attn_.backward(ctx.self_attn, g).dx; });
-    r.dc = adaln_.backward(ctx.adaln, dmod);
-    r.dx = std::move(dh);
+    r.dx = dy;
+    zero_padding(r.dx, ctx.pad);  // padded outputs are constant 0
+    static_cast<Block&>(*this).backward_branches(ctx, r);
     return r;
   }
+
+  const Config& config() const { return cfg_; }  // mlp_hidden resolved (never 0)
+  AdaLnModulation<T>& adaln() { return adaln_; }
+  Attention& self_attn() { return self_attn_; }
+  Attention& cross_attn() { return cross_attn_; }
+  Mlp<T>& mlp() { return mlp_; }
+
+ protected:
+  FlowBlockBase() = default;
+  FlowBlockBase(const Config& cfg, Index adaln_chunks)
+      : cfg_(detail::validated_flow_block(Block::kName, cfg)),
+        adaln_(AdaLnModulationConfig{cfg_.dim, cfg_.dim, adaln_chunks}),
+        self_attn_(AttentionConfig{cfg_.dim, cfg_.heads, 0, cfg_.qk_norm}),
+        cross_attn_(AttentionConfig{cfg_.dim, cfg_.heads, 0, cfg_.qk_norm}),
+        mlp_(MlpConfig{cfg_.dim, cfg_.mlp_hidden, cfg_.dim}),
+        drop_(cfg_.dropout) {}
+
+  Config cfg_;
+  AdaLnModulation<T> adaln_;
+  Attention self_attn_, cross_attn_;
+  Mlp<T> mlp_;
+  Dropout<T> drop_;
+
+ private:
+  const Block& block() const { return static_cast<const Block&>(*this); }
+
+  // x [B*n, dim] with pad, c [B, dim]
+  void check_inputs(const char* method, const Matrix<T>& x, const Padding& pad, const Matrix<T>& c) const {
+    const std::string what = Block::kName + std::string(method);
+    require_shape(what + " x", x.rows(), x.cols(), -1, cfg_.dim);
+    pad.check_rows(what + " x", x.rows());
+    require_shape(what + " c (one row per sample)", c.rows(), c.cols(), pad.batch, cfg_.dim);
+  }
+
+  template <class Cross>
+  Matrix<T> run(const Matrix<T>& x, const Padding& pad, const Matrix<T>& c, Rng* rng, Context* ctx,
+                Cross&& cross) const {
+    Matrix<T> h = x;
+    block().branches(h, pad, c, rng, ctx, cross);
+    zero_padding(h, pad);
+    return h;
+  }
+};
+
+// ---------------------------------------------------------------------------------------------------------
+
+template <class T>
+struct OrbitBlockContext : FlowBlockContext<T> {
+  // One adaLN-modulated, gated residual branch.
+  struct Branch {
+    typename LayerNorm<T>::Context norm;
+    ModulateContext<T> mod;
+    typename Dropout<T>::Context drop;
+    GateContext<T> gate;
+  };
+  Branch sa, ca, ff;
+};
+
+// adaLN chunk 3*i + {0, 1, 2} = shift, scale, gate of branch i (0 self-attention, 1 cross-attention, 2 MLP).
+template <class T>
+class OrbitBlock : public FlowBlockBase<OrbitBlock<T>, T, OrbitBlockConfig, OrbitBlockContext<T>> {
+  using Base = FlowBlockBase<OrbitBlock<T>, T, OrbitBlockConfig, OrbitBlockContext<T>>;
+  friend Base;
+  using Base::adaln_, Base::self_attn_, Base::cross_attn_, Base::mlp_, Base::drop_;
+
+ public:
+  using typename Base::Context;
+  static constexpr const char* kName = "OrbitBlock";
+
+  OrbitBlock() = default;
+  explicit OrbitBlock(const OrbitBlockConfig& cfg)
+      : Base(cfg, 9), norm_(LayerNormConfig{this->cfg_.dim, false, this->cfg_.norm_eps}) {}
 
   template <class F>
   void visit_parameters(F&& f, const std::string& prefix = "") {
@@ -364,33 +418,45 @@ class OrbitBlock {
     mlp_.visit_parameters(f, prefix + "mlp.");
   }
 
-  const OrbitBlockConfig& config() const { return cfg_; }  // mlp_hidden resolved (never 0)
-  AdaLnModulation<T>& adaln() { return adaln_; }
-  Attention& self_attn() { return self_attn_; }
-  Attention& cross_attn() { return cross_attn_; }
-  Mlp<T>& mlp() { return mlp_; }
-
  private:
-  // Chunk 3*i + {0, 1, 2} = shift, scale, gate of branch i (0 self-attention, 1 cross-attention, 2 MLP).
   template <class Cross>
-  Matrix<T> run(const Matrix<T>& x, const Padding& pad, const Matrix<T>& c, Rng* rng, Context* ctx,
-                Cross&& cross) const {
-    if (ctx) ctx->pad = pad;
+  void branches(Matrix<T>& h, const Padding& pad, const Matrix<T>& c, Rng* rng, Context* ctx, Cross& cross) const {
     const Matrix<T> mod = adaln_.forward(c, ctx ? &ctx->adaln : nullptr);
-    Matrix<T> h = x;
     add_branch(h, pad.time, mod, 0, rng, ctx ? &ctx->sa : nullptr,
                [&](const Matrix<T>& a) { return self_attn_.forward_self(a, pad, ctx ? &ctx->self_attn : nullptr); });
     add_branch(h, pad.time, mod, 1, rng, ctx ? &ctx->ca : nullptr,
                [&](const Matrix<T>& a) { return cross(a, ctx ? &ctx->cross_attn : nullptr); });
     add_branch(h, pad.time, mod, 2, rng, ctx ? &ctx->ff : nullptr,
                [&](const Matrix<T>& a) { return mlp_.forward(a, ctx ? &ctx->mlp : nullptr); });
-    zero_padding(h, pad);
-    return h;
   }
+
+  void infer_branches(const FlowBlockPass<T>& p) const {
+    p.input(norm_, 0, 1);
+    p.self_attention(self_attn_, p.add_gated_by_chunk(2));
+    p.input(norm_, 3, 4);
+    p.cross_attention(cross_attn_, p.add_gated_by_chunk(5));
+    p.input(norm_, 6, 7);
+    p.mlp(mlp_, p.add_gated_by_chunk(8));
+  }
+
+  void backward_branches(const Context& ctx, typename Base::InputGrads& r) {
+    Matrix<T>& dh = r.dx;
+    Matrix<T> dmod;  // [B, 9*dim]
+    branch_backward(dh, dmod, 2, ctx.ff, [&](const Matrix<T>& g) { return mlp_.backward(ctx.mlp, g); });
+    branch_backward(dh, dmod, 1, ctx.ca, [&](const Matrix<T>& g) {
+      auto a = cross_attn_.backward(ctx.cross_attn, g);
+      r.dmemory = std::move(a.dmemory);
+      return std::move(a.dx);
+    });
+    branch_backward(dh, dmod, 0, ctx.sa, [&](const Matrix<T>& g) { return self_attn_.backward(ctx.self_attn, g).dx; });
+    r.dc = adaln_.backward(ctx.adaln, dmod);
+  }
+
+  using Branch = typename Context::Branch;
 
   // h += gate_i * Drop(f(modulate(LN(h), shift_i, scale_i)))
   template <class F>
-  void add_branch(Matrix<T>& h, Index time, const Matrix<T>& mod, Index i, Rng* rng, BranchContext* bc, F&& f) const {
+  void add_branch(Matrix<T>& h, Index time, const Matrix<T>& mod, Index i, Rng* rng, Branch* bc, F&& f) const {
     const Matrix<T> a = modulate(norm_.forward(h, bc ? &bc->norm : nullptr), adaln_.chunk(mod, 3 * i),
                                  adaln_.chunk(mod, 3 * i + 1), time, bc ? &bc->mod : nullptr);
     const Matrix<T> u = detail::maybe_dropout(drop_, f(a), rng, bc ? &bc->drop : nullptr);
@@ -399,7 +465,7 @@ class OrbitBlock {
 
   // dh: gradient of the branch's output (the residual stream after it); adds the path through the branch.
   template <class F>
-  void branch_backward(Matrix<T>& dh, Matrix<T>& dmod, Index i, const BranchContext& bc, F&& f_backward) {
+  void branch_backward(Matrix<T>& dh, Matrix<T>& dmod, Index i, const Branch& bc, F&& f_backward) {
     const GateGrads<T> g = gate_backward(bc.gate, dh);
     adaln_.add_chunk_grad(dmod, 3 * i + 2, g.dg);
     const Matrix<T> da = f_backward(drop_.backward(bc.drop, g.dy));
@@ -409,110 +475,81 @@ class OrbitBlock {
     dh += norm_.backward(bc.norm, m.dx);
   }
 
-  OrbitBlockConfig cfg_;
-  AdaLnModulation<T> adaln_;
   LayerNorm<T> norm_;  // without affine parameters (adaLN supplies them), so one instance serves all branches
-  Attention self_attn_, cross_attn_;
-  Mlp<T> mlp_;
-  Dropout<T> drop_;
 };
 
 // ---------------------------------------------------------------------------------------------------------
 
 template <class T>
-class NovaBlock {
- public:
-  using Scalar = T;
-  using Config = NovaBlockConfig;
-  using Attention = MultiHeadAttention<T>;
-  using KvCache = typename Attention::KvCache;
+struct NovaBlockContext : FlowBlockContext<T> {
+  typename LayerNorm<T>::Context norm1, norm2, norm3;
+  typename Dropout<T>::Context drop_sa, drop_ca, drop_ff;
+  ModulateContext<T> mod;
+  Matrix<T> update;  // [B*n, dim] the cross-attention update before the gate (dgate needs it)
+};
 
-  struct Context {
-    Padding pad;
-    typename LayerNorm<T>::Context norm1, norm2, norm3;
-    typename Attention::Context self_attn, cross_attn;
-    typename Mlp<T>::Context mlp;
-    typename Dropout<T>::Context drop_sa, drop_ca, drop_ff;
-    typename AdaLnModulation<T>::Context adaln;
-    ModulateContext<T> mod;
-    Matrix<T> update;  // [B*n, dim] the cross-attention update before the gate (dgate needs it)
-  };
-  struct InputGrads {
-    Matrix<T> dx;       // [B*n, dim]
-    Matrix<T> dc;       // [B, dim]
-    Matrix<T> dmemory;  // [B*L, dim]
-  };
+// adaLN chunks 0, 1 = shift, scale of the cross-attention's LayerNorm.
+template <class T>
+class NovaBlock : public FlowBlockBase<NovaBlock<T>, T, NovaBlockConfig, NovaBlockContext<T>> {
+  using Base = FlowBlockBase<NovaBlock<T>, T, NovaBlockConfig, NovaBlockContext<T>>;
+  friend Base;
+  using Base::adaln_, Base::self_attn_, Base::cross_attn_, Base::mlp_, Base::drop_;
+
+ public:
+  using typename Base::Context;
+  static constexpr const char* kName = "NovaBlock";
 
   NovaBlock() = default;
   explicit NovaBlock(const NovaBlockConfig& cfg)
-      : cfg_(detail::validated_flow_block("NovaBlock", cfg)),
-        norm1_(LayerNormConfig{cfg_.dim, true, cfg_.norm_eps}),
-        self_attn_(AttentionConfig{cfg_.dim, cfg_.heads, 0, cfg_.qk_norm}),
-        adaln_(AdaLnModulationConfig{cfg_.dim, cfg_.dim, 2}),
-        norm2_(LayerNormConfig{cfg_.dim, false, cfg_.norm_eps}),
-        cross_attn_(AttentionConfig{cfg_.dim, cfg_.heads, 0, cfg_.qk_norm}),
-        gate_("gate", {cfg_.dim}, Init::zeros()),
-        norm3_(LayerNormConfig{cfg_.dim, true, cfg_.norm_eps}),
-        mlp_(MlpConfig{cfg_.dim, cfg_.mlp_hidden, cfg_.dim}),
-        drop_(cfg_.dropout) {}
+      : Base(cfg, 2),
+        norm1_(LayerNormConfig{this->cfg_.dim, true, this->cfg_.norm_eps}),
+        norm2_(LayerNormConfig{this->cfg_.dim, false, this->cfg_.norm_eps}),
+        norm3_(LayerNormConfig{this->cfg_.dim, true, this->cfg_.norm_eps}),
+        gate_("gate", {this->cfg_.dim}, Init::zeros()) {}
 
-  // x [B*n, dim], c [B, dim], memory [B*L, dim] -> [B*n, dim], padded rows 0.
-  Matrix<T> forward(const Matrix<T>& x, const Padding& pad, const Matrix<T>& c, const Matrix<T>& memory,
-                    const Padding& text_pad, Rng* rng = nullptr, Context* ctx = nullptr) const {
-    detail::check_flow_block_inputs("NovaBlock.forward", x.rows(), x.cols(), pad, c.rows(), c.cols(), cfg_.dim);
-    return run(x, pad, c, rng, ctx, [&](const Matrix<T>& q, typename Attention::Context* actx) {
-      return cross_attn_.forward(q, pad, memory, text_pad, actx);
-    });
+  template <class F>
+  void visit_parameters(F&& f, const std::string& prefix = "") {
+    norm1_.visit_parameters(f, prefix + "norm1.");
+    self_attn_.visit_parameters(f, prefix + "self_attn.");
+    adaln_.visit_parameters(f, prefix + "adaln.");
+    cross_attn_.visit_parameters(f, prefix + "cross_attn.");
+    f(prefix + gate_.name, gate_);
+    norm3_.visit_parameters(f, prefix + "norm3.");
+    mlp_.visit_parameters(f, prefix + "mlp.");
   }
 
-  KvCache precompute_kv(const Matrix<T>& memory, const Padding& text_pad) const {
-    return cross_attn_.precompute_kv(memory, text_pad);
+  Parameter<T>& gate() { return gate_; }
+
+ private:
+  template <class Cross>
+  void branches(Matrix<T>& h, const Padding& pad, const Matrix<T>& c, Rng* rng, Context* ctx, Cross& cross) const {
+    h += detail::maybe_dropout(
+        drop_, self_attn_.forward_self(norm1_.forward(h, ctx ? &ctx->norm1 : nullptr), pad, ctx ? &ctx->self_attn : nullptr),
+        rng, ctx ? &ctx->drop_sa : nullptr);
+
+    const Matrix<T> mod = adaln_.forward(c, ctx ? &ctx->adaln : nullptr);
+    const Matrix<T> q = modulate(norm2_.forward(h, ctx ? &ctx->norm2 : nullptr), adaln_.chunk(mod, 0),
+                                 adaln_.chunk(mod, 1), pad.time, ctx ? &ctx->mod : nullptr);
+    Matrix<T> u = detail::maybe_dropout(drop_, cross(q, ctx ? &ctx->cross_attn : nullptr), rng,
+                                        ctx ? &ctx->drop_ca : nullptr);
+    h.array() += u.array().rowwise() * gate_.value.row(0).array();
+    if (ctx) ctx->update = std::move(u);
+
+    h += detail::maybe_dropout(drop_, mlp_.forward(norm3_.forward(h, ctx ? &ctx->norm3 : nullptr), ctx ? &ctx->mlp : nullptr),
+                               rng, ctx ? &ctx->drop_ff : nullptr);
   }
 
-  // Inference: equals forward(x, pad, c, memory, kv.kpad) without dropout, using the cached K/V.
-  Matrix<T> forward_cached(const Matrix<T>& x, const Padding& pad, const Matrix<T>& c, const KvCache& kv) const {
-    detail::check_flow_block_inputs("NovaBlock.forward_cached", x.rows(), x.cols(), pad, c.rows(), c.cols(), cfg_.dim);
-    return run(x, pad, c, nullptr, nullptr, [&](const Matrix<T>& q, typename Attention::Context*) {
-      return cross_attn_.forward_cached(q, pad, kv);
-    });
+  void infer_branches(const FlowBlockPass<T>& p) const {
+    p.input(norm1_);
+    p.self_attention(self_attn_, p.add());
+    p.input(norm2_, 0, 1);
+    p.cross_attention(cross_attn_, p.add_gated(gate_.value));
+    p.input(norm3_);
+    p.mlp(mlp_, p.add());
   }
 
-  // c [B, dim] -> the adaLN output [B, 2*dim] that infer() takes (rows of any batch of conditions).
-  Matrix<T> modulation(const Matrix<T>& c) const { return adaln_.forward(c); }
-  void modulation_into(const Matrix<T>& silu_c, Matrix<T>& out) const { adaln_.forward_activated_into(silu_c, out); }
-  Index modulation_width() const { return adaln_.out_width(); }
-
-  // Packed copies of the latent-side weights for infer() (valid until the weights change).
-  FlowBlockPacked<T> pack_weights() const { return detail::pack_block(self_attn_, cross_attn_, mlp_); }
-
-  // The sampling path: h [B*n, dim] <- forward_cached(h, pad, c, kv), where rows m0 .. m0+B-1 of `mod` are
-  // modulation(c). Writes only into h and ws; the work of each step is split between par's threads.
-  void infer(Matrix<T>& h, const Padding& pad, const Matrix<T>& mod, Index m0, const KvCache& kv,
-             FlowBlockWorkspace<T>& ws, const ForkJoin& par, const FlowBlockPacked<T>* packed = nullptr,
-             Index kv_sample0 = 0) const {
-    static const FlowBlockPacked<T> none{};
-    const FlowBlockPacked<T>& pk = packed ? *packed : none;
-    const Index d = cfg_.dim, time = pad.time;
-    detail::norm_modulate_rows<T>(par, norm1_, h, ws.a, time, nullptr, 0, 0, 0);
-    detail::self_attention_infer(par, self_attn_, pk, ws, pad, [&](Index c0, Index nc) {
-      h.middleCols(c0, nc) += ws.u.middleCols(c0, nc);
-    });
-    detail::norm_modulate_rows(par, norm2_, h, ws.a, time, &mod, m0, 0, d);
-    detail::cross_attention_infer(par, cross_attn_, pk, ws, pad, kv, kv_sample0, [&](Index c0, Index nc) {
-      h.middleCols(c0, nc).array() +=
-          ws.u.middleCols(c0, nc).array().rowwise() * gate_.value.row(0).segment(c0, nc).array();
-    });
-    detail::norm_modulate_rows<T>(par, norm3_, h, ws.a, time, nullptr, 0, 0, 0);
-    detail::mlp_infer(par, mlp_, pk, ws, [&](Index c0, Index nc) { h.middleCols(c0, nc) += ws.u.middleCols(c0, nc); });
-    zero_padding(h, pad);
-  }
-
-  // dy [B*n, dim] -> {dx, dc, dmemory}; accumulates the parameter gradients.
-  InputGrads backward(const Context& ctx, const Matrix<T>& dy) {
-    require_shape("NovaBlock.backward gradient", dy.rows(), dy.cols(), ctx.pad.rows(), cfg_.dim);
-    InputGrads r;
-    Matrix<T> dh = dy;
-    zero_padding(dh, ctx.pad);
+  void backward_branches(const Context& ctx, typename Base::InputGrads& r) {
+    Matrix<T>& dh = r.dx;
     dh += norm3_.backward(ctx.norm3, mlp_.backward(ctx.mlp, drop_.backward(ctx.drop_ff, dh)));
 
     gate_.grad.row(0) += (dh.array() * ctx.update.array()).colwise().sum().matrix();
@@ -527,63 +564,10 @@ class NovaBlock {
     dh += norm2_.backward(ctx.norm2, m.dx);
 
     dh += norm1_.backward(ctx.norm1, self_attn_.backward(ctx.self_attn, drop_.backward(ctx.drop_sa, dh)).dx);
-    r.dx = std::move(dh);
-    return r;
   }
 
-  template <class F>
-  void visit_parameters(F&& f, const std::string& prefix = "") {
-    norm1_.visit_parameters(f, prefix + "norm1.");
-    self_attn_.visit_parameters(f, prefix + "self_attn.");
-    adaln_.visit_parameters(f, prefix + "adaln.");
-    cross_attn_.visit_parameters(f, prefix + "cross_attn.");
-    f(prefix + gate_.name, gate_);
-    norm3_.visit_parameters(f, prefix + "norm3.");
-    mlp_.visit_parameters(f, prefix + "mlp.");
-  }
-
-  const NovaBlockConfig& config() const { return cfg_; }  // mlp_hidden resolved (never 0)
-  AdaLnModulation<T>& adaln() { return adaln_; }
-  Attention& self_attn() { return self_attn_; }
-  Attention& cross_attn() { return cross_attn_; }
-  Parameter<T>& gate() { return gate_; }
-  Mlp<T>& mlp() { return mlp_; }
-
- private:
-  template <class Cross>
-  Matrix<T> run(const Matrix<T>& x, const Padding& pad, const Matrix<T>& c, Rng* rng, Context* ctx,
-                Cross&& cross) const {
-    const Index time = pad.time;
-    if (ctx) ctx->pad = pad;
-    Matrix<T> h = x;
-    h += detail::maybe_dropout(
-        drop_, self_attn_.forward_self(norm1_.forward(h, ctx ? &ctx->norm1 : nullptr), pad, ctx ? &ctx->self_attn : nullptr),
-        rng, ctx ? &ctx->drop_sa : nullptr);
-
-    const Matrix<T> mod = adaln_.forward(c, ctx ? &ctx->adaln : nullptr);
-    const Matrix<T> q = modulate(norm2_.forward(h, ctx ? &ctx->norm2 : nullptr), adaln_.chunk(mod, 0),
-                                 adaln_.chunk(mod, 1), time, ctx ? &ctx->mod : nullptr);
-    Matrix<T> u = detail::maybe_dropout(drop_, cross(q, ctx ? &ctx->cross_attn : nullptr), rng,
-                                        ctx ? &ctx->drop_ca : nullptr);
-    h.array() += u.array().rowwise() * gate_.value.row(0).array();
-    if (ctx) ctx->update = std::move(u);
-
-    h += detail::maybe_dropout(drop_, mlp_.forward(norm3_.forward(h, ctx ? &ctx->norm3 : nullptr), ctx ? &ctx->mlp : nullptr),
-                               rng, ctx ? &ctx->drop_ff : nullptr);
-    zero_padding(h, pad);
-    return h;
-  }
-
-  NovaBlockConfig cfg_;
-  LayerNorm<T> norm1_;
-  Attention self_attn_;
-  AdaLnModulation<T> adaln_;
-  LayerNorm<T> norm2_;
-  Attention cross_attn_;
+  LayerNorm<T> norm1_, norm2_, norm3_;  // norm2_ without affine parameters: adaLN supplies them
   Parameter<T> gate_;  // [dim], zero: the block starts as an unconditioned pre-LN transformer layer
-  LayerNorm<T> norm3_;
-  Mlp<T> mlp_;
-  Dropout<T> drop_;
 };
 
 }  // namespace fcm
