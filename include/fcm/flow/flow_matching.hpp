@@ -323,7 +323,7 @@ struct FlowMatchingConfig {
 // buffers across calls, so it is not const: use one generator per thread.
 template <class S>
 class FlowMatching {
-  FCM_FLOW_CHECK_SOLVER("fcm::FlowMatching", S);
+  static_assert(detail::check_solver<S>());
 
  public:
   using Scalar = typename detail::solver_scalar_or<S, float>::type;

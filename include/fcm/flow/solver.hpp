@@ -4,7 +4,7 @@
 //     f(const Matrix<T>& z, T t, Matrix<T>& v)      // writes v = dz/dt at (z, t), v shaped like z
 // `evaluations` times. Its stage buffers are members sized by reserve() (or by the first step), so a run of
 // many steps on one shape allocates nothing after the first step: every update below is coefficient-wise
-// and evaluates straight into a buffer of the right size.
+// and evaluates straight into a buffer of the right size. All four are ExplicitRungeKutta with their tableau:
 //
 //   Euler     order 1, 1 evaluation:  z += h k1
 //   Midpoint  order 2, 2 evaluations: z += h f(z + h/2 k1, t + h/2)
@@ -17,6 +17,7 @@
 #include "fcm/core/tensor.hpp"
 
 #include <array>
+#include <cstddef>
 #include <cmath>
 #include <concepts>
 #include <string>
@@ -59,117 +60,103 @@ class TimeGrid {
   std::vector<double> points_;
 };
 
-template <class T>
-class Euler {
+// The Butcher tableau of an explicit Runge-Kutta method with S stages:
+//   k_i = f(z + h sum_{j<i} a[i][j] k_j, t + c[i] h),   then   z += (h / b_den) sum_i b[i] k_i.
+// The weights are integers over one denominator so that the update rounds as the textbook formula does:
+// h/6 (k1 + 2 k2 + 2 k3 + k4), not h/6 k1 + h/3 k2 + ... (h/6 is not h times the double nearest 1/6).
+template <size_t S>
+struct ButcherTableau {
+  const char* name;
+  int order;
+  double a[S][S], c[S];  // the stages' weights and times
+  int b[S], b_den;       // the update's weights, over their common denominator
+};
+
+inline constexpr ButcherTableau<1> kEulerTableau{"euler", 1, {{0}}, {0}, {1}, 1};
+inline constexpr ButcherTableau<2> kMidpointTableau{"midpoint", 2, {{0}, {0.5}}, {0, 0.5}, {0, 1}, 1};
+inline constexpr ButcherTableau<2> kHeunTableau{"heun", 2, {{0}, {1}}, {0, 1}, {1, 1}, 2};  // explicit trapezoid
+inline constexpr ButcherTableau<4> kRk4Tableau{"rk4", 4, {{0}, {0.5}, {0, 0.5}, {0, 0, 1}}, {0, 0.5, 0.5, 1},
+                                               {1, 2, 2, 1}, 6};
+
+namespace detail {
+
+// The j < n with w[j] != 0, in order: the terms of a tableau sum that are not multiplied by zero (skipped, not
+// added as 0 * k, so that an inf in k or the sign of a zero does not leak into the sum).
+template <size_t S>
+struct TableauTerms {
+  size_t index[S]{}, count = 0;
+};
+template <class W, size_t S>
+constexpr TableauTerms<S> nonzero_terms(const W (&w)[S], size_t n) {
+  TableauTerms<S> r;
+  for (size_t j = 0; j < n; ++j)
+    if (w[j] != 0) r.index[r.count++] = j;
+  return r;
+}
+
+}  // namespace detail
+
+// The explicit Runge-Kutta step of `Tableau`. Each stage and the update is one coefficient-wise Eigen
+// expression, unrolled at compile time with the zero coefficients left out, so a step evaluates straight into
+// its buffers (k_1..k_S and one stage state) and does exactly the arithmetic of the hand-written formulas above.
+template <class T, const auto& Tableau>
+class ExplicitRungeKutta {
+  static constexpr size_t S = std::size(Tableau.c);
+  static constexpr size_t kBuffers = S > 1 ? S + 1 : 1;  // k_1 .. k_S, then the stage state when there are stages
+
  public:
   using Scalar = T;
-  static constexpr int order = 1;
-  static constexpr int evaluations = 1;
-  static constexpr const char* name = "euler";
+  static constexpr int order = Tableau.order;
+  static constexpr int evaluations = static_cast<int>(S);
+  static constexpr const char* name = Tableau.name;
 
-  void reserve(Index rows, Index cols) { k1_.resize(rows, cols); }
+  void reserve(Index rows, Index cols) { for (Matrix<T>& m : buffers_) m.resize(rows, cols); }
 
   template <class F>
   void step(F&& f, Matrix<T>& z, T t, T h) {
-    f(static_cast<const Matrix<T>&>(z), t, k1_);
-    z += h * k1_;
+    f(std::as_const(z), t, buffers_[0]);
+    [&]<size_t... I>(std::index_sequence<I...>) { (stage<I + 1>(f, z, t, h), ...); }(std::make_index_sequence<S - 1>{});
+    static constexpr auto terms = detail::nonzero_terms(Tableau.b, S);
+    [&]<size_t... J>(std::index_sequence<J...>) {
+      z += (h / T(Tableau.b_den)) * (... + weighted<Tableau.b[terms.index[J]], terms.index[J]>());
+    }(std::make_index_sequence<terms.count>{});
   }
 
-  std::array<const Matrix<T>*, 1> buffers() const { return {&k1_}; }
+  std::array<const Matrix<T>*, kBuffers> buffers() const {
+    std::array<const Matrix<T>*, kBuffers> r;
+    for (size_t i = 0; i < r.size(); ++i) r[i] = &buffers_[i];
+    return r;
+  }
 
  private:
-  Matrix<T> k1_;
+  // k_I = f(z + h sum_j a[I][j] k_j, t + c[I] h)
+  template <size_t I, class F>
+  void stage(F& f, const Matrix<T>& z, T t, T h) {
+    static constexpr auto terms = detail::nonzero_terms(Tableau.a[I], I);
+    Matrix<T>& state = buffers_[S];
+    [&]<size_t... J>(std::index_sequence<J...>) {
+      state = (z + ... + ((h * T(Tableau.a[I][terms.index[J]])) * buffers_[terms.index[J]]));
+    }(std::make_index_sequence<terms.count>{});
+    constexpr double c = Tableau.c[I];
+    f(std::as_const(state), c == 0 ? t : t + h * T(c), buffers_[I]);
+  }
+
+  // w k_j as an expression; k_j itself when w = 1, so that e.g. Euler's update is z += h k1 as written.
+  template <int W, size_t J>
+  decltype(auto) weighted() const {
+    if constexpr (W == 1) return static_cast<const Matrix<T>&>(buffers_[J]);
+    else return T(W) * buffers_[J];
+  }
+
+  std::array<Matrix<T>, kBuffers> buffers_;
 };
 
-template <class T>
-class Midpoint {
- public:
-  using Scalar = T;
-  static constexpr int order = 2;
-  static constexpr int evaluations = 2;
-  static constexpr const char* name = "midpoint";
-
-  void reserve(Index rows, Index cols) {
-    k1_.resize(rows, cols);
-    k2_.resize(rows, cols);
-    stage_.resize(rows, cols);
-  }
-
-  template <class F>
-  void step(F&& f, Matrix<T>& z, T t, T h) {
-    const T half = h / T(2);
-    f(static_cast<const Matrix<T>&>(z), t, k1_);
-    stage_ = z + half * k1_;
-    f(static_cast<const Matrix<T>&>(stage_), t + half, k2_);
-    z += h * k2_;
-  }
-
-  std::array<const Matrix<T>*, 3> buffers() const { return {&k1_, &k2_, &stage_}; }
-
- private:
-  Matrix<T> k1_, k2_, stage_;
-};
-
-template <class T>
-class Heun {
- public:
-  using Scalar = T;
-  static constexpr int order = 2;
-  static constexpr int evaluations = 2;
-  static constexpr const char* name = "heun";
-
-  void reserve(Index rows, Index cols) {
-    k1_.resize(rows, cols);
-    k2_.resize(rows, cols);
-    stage_.resize(rows, cols);
-  }
-
-  // No EDM-style shortcut on the last step: that one exists because sigma_next = 0 is singular in EDM's
-  // parameterisation; at t = 1 the flow velocity is regular.
-  template <class F>
-  void step(F&& f, Matrix<T>& z, T t, T h) {
-    f(static_cast<const Matrix<T>&>(z), t, k1_);
-    stage_ = z + h * k1_;
-    f(static_cast<const Matrix<T>&>(stage_), t + h, k2_);
-    z += (h / T(2)) * (k1_ + k2_);
-  }
-
-  std::array<const Matrix<T>*, 3> buffers() const { return {&k1_, &k2_, &stage_}; }
-
- private:
-  Matrix<T> k1_, k2_, stage_;
-};
-
-template <class T>
-class RK4 {
- public:
-  using Scalar = T;
-  static constexpr int order = 4;
-  static constexpr int evaluations = 4;
-  static constexpr const char* name = "rk4";
-
-  void reserve(Index rows, Index cols) {
-    for (Matrix<T>* m : {&k1_, &k2_, &k3_, &k4_, &stage_}) m->resize(rows, cols);
-  }
-
-  template <class F>
-  void step(F&& f, Matrix<T>& z, T t, T h) {
-    const T half = h / T(2);
-    f(static_cast<const Matrix<T>&>(z), t, k1_);
-    stage_ = z + half * k1_;
-    f(static_cast<const Matrix<T>&>(stage_), t + half, k2_);
-    stage_ = z + half * k2_;
-    f(static_cast<const Matrix<T>&>(stage_), t + half, k3_);
-    stage_ = z + h * k3_;
-    f(static_cast<const Matrix<T>&>(stage_), t + h, k4_);
-    z += (h / T(6)) * (k1_ + T(2) * k2_ + T(2) * k3_ + k4_);
-  }
-
-  std::array<const Matrix<T>*, 5> buffers() const { return {&k1_, &k2_, &k3_, &k4_, &stage_}; }
-
- private:
-  Matrix<T> k1_, k2_, k3_, k4_, stage_;
-};
+// No EDM-style shortcut on Heun's last step: that one exists because sigma_next = 0 is singular in EDM's
+// parameterisation; at t = 1 the flow velocity is regular.
+template <class T> using Euler = ExplicitRungeKutta<T, kEulerTableau>;
+template <class T> using Midpoint = ExplicitRungeKutta<T, kMidpointTableau>;
+template <class T> using Heun = ExplicitRungeKutta<T, kHeunTableau>;
+template <class T> using RK4 = ExplicitRungeKutta<T, kRk4Tableau>;
 
 namespace detail {
 
@@ -213,18 +200,29 @@ struct solver_scalar_or<S, Fallback> {
 template <class S>
 concept Solver = detail::SolverScalar<S> && detail::SolverTraits<S> && detail::SolverStep<S>;
 
-// One sentence per broken clause of the Solver contract.
-#define FCM_FLOW_CHECK_SOLVER(WHO, S)                                                                            \
-  static_assert(::fcm::detail::SolverScalar<S>,                                                                  \
-                WHO ": the Solver must name its scalar as a nested `using Scalar = float;` (or double), e.g. "   \
-                    "fcm::Euler<float>, not fcm::Euler; see docs/flow-sampling.md");                             \
-  static_assert(::fcm::detail::SolverTraits<S>,                                                                  \
-                WHO ": the Solver needs `static constexpr int order` and `static constexpr int evaluations` "   \
-                    "(velocity calls per step); see docs/flow-sampling.md");                                     \
-  static_assert(::fcm::detail::SolverStep<S>,                                                                    \
-                WHO ": the Solver needs reserve(rows, cols) and step(f, z, t, h) that advances z (Matrix<Scalar>&) " \
-                    "from t to t + h in place, calling f(const Matrix<Scalar>& z, Scalar t, Matrix<Scalar>& v); " \
-                    "see docs/flow-sampling.md")
+namespace detail {
+
+// The Solver contract's first broken clause as one sentence (the later clauses usually fail only because of
+// it). Always true, so that the caller's static_assert(detail::check_solver<S>()) adds no message of its own.
+template <class S>
+constexpr bool check_solver() {
+  if constexpr (!SolverScalar<S>)
+    static_assert(SolverScalar<S>,
+                  "the Solver must name its scalar as a nested `using Scalar = float;` (or double), e.g. "
+                  "fcm::Euler<float>, not fcm::Euler; see docs/flow-sampling.md");
+  else if constexpr (!SolverTraits<S>)
+    static_assert(SolverTraits<S>,
+                  "the Solver needs `static constexpr int order` and `static constexpr int evaluations` "
+                  "(velocity calls per step); see docs/flow-sampling.md");
+  else
+    static_assert(SolverStep<S>,
+                  "the Solver needs reserve(rows, cols) and step(f, z, t, h) that advances z (Matrix<Scalar>&) "
+                  "from t to t + h in place, calling f(const Matrix<Scalar>& z, Scalar t, Matrix<Scalar>& v); "
+                  "see docs/flow-sampling.md");
+  return true;
+}
+
+}  // namespace detail
 
 // The library's solvers by name, the one list that configs, Model and the command line accept.
 inline constexpr std::array<std::string_view, 4> kSolverNames = {"euler", "heun", "midpoint", "rk4"};
@@ -250,17 +248,23 @@ decltype(auto) visit_solver(std::string_view name, F&& f) {
   throw ConfigError("solver '" + std::string(name) + "' (expected " + solver_names_text() + ")");
 }
 
+// Step i of `grid`: z from t_i to t_{i+1}, with the times in S::Scalar as every sampler passes them.
+template <class S, class F>
+void grid_step(S& solver, F&& f, Matrix<typename S::Scalar>& z, const TimeGrid& grid, int i) {
+  using T = typename S::Scalar;
+  const double t0 = grid[i], t1 = grid[i + 1];
+  solver.step(f, z, static_cast<T>(t0), static_cast<T>(t1 - t0));
+}
+
 // Integrates z from grid[0] to grid[N] with `solver`; after each step calls after_step(i, t_{i+1}, z), i
 // 1-based, where the caller re-applies masks or reports progress.
 template <class S, class F, class After>
 void integrate(S& solver, F&& f, Matrix<typename S::Scalar>& z, const TimeGrid& grid, After&& after_step) {
-  FCM_FLOW_CHECK_SOLVER("fcm::integrate", S);
-  using T = typename S::Scalar;
+  static_assert(detail::check_solver<S>());
   solver.reserve(z.rows(), z.cols());
   for (int i = 0; i < grid.steps(); ++i) {
-    const double t0 = grid[i], t1 = grid[i + 1];
-    solver.step(f, z, static_cast<T>(t0), static_cast<T>(t1 - t0));
-    after_step(i + 1, t1, z);
+    grid_step(solver, f, z, grid, i);
+    after_step(i + 1, grid[i + 1], z);
   }
 }
 
