@@ -14,7 +14,9 @@
 #include "fcm/flow/flow_matching.hpp"
 
 #include <algorithm>
+#include <array>
 #include <cmath>
+#include <span>
 #include <string>
 #include <vector>
 
@@ -42,8 +44,9 @@ struct DiffusionConfig {
 
 // sample() reuses its buffers across calls (not const): one generator per thread.
 template <class T>
-class Diffusion {
+class Diffusion : public detail::Generator<Diffusion<T>, T> {
  public:
+  static constexpr const char* kName = "Diffusion";
   using Scalar = T;
   using Config = DiffusionConfig;
 
@@ -117,22 +120,7 @@ class Diffusion {
     return pair;
   }
 
-  Loss<T> loss(const Matrix<T>& prediction, const TrainingPair<T>& pair, const Padding& pad) const {
-    return masked_mse_loss(prediction, pair.target, pad);
-  }
-
-  // ---- sampling ---------------------------------------------------------------------------------------
-  // x_{K-1} ~ N(0, I) from `rng` (padded rows 0), denoised to x0; DDPM's ancestral noise comes from the
-  // same stream, after the initial draw.
-  template <class Model, class OnStep = NoProgress>
-  Matrix<T> sample(const Model& model, const Matrix<T>& text, const Padding& text_pad, const Padding& pad,
-                   Index dim, Rng& rng, OnStep&& on_step = {}) {
-    if (dim < 1) throw ShapeError("Diffusion::sample: latent dim must be >= 1, got " + std::to_string(dim));
-    Matrix<T> x(pad.rows(), dim);
-    detail::fill_gaussian(x, pad, rng);
-    return sample_from(model, text, text_pad, pad, std::move(x), &rng, std::forward<OnStep>(on_step));
-  }
-
+  // ---- sampling: sample() and loss() (detail::Generator) ---------------------------------------------
   // From a given x_{K-1} [B*n, D]. `rng` may be null only for deterministic DDIM (eta = 0).
   //   x0_hat = (x - sqrt(1-ab) eps_hat) / sqrt(ab)      (epsilon)   or  sqrt(ab) x - sqrt(1-ab) v_hat   (v)
   //   eps_hat = (x - sqrt(ab) x0_hat) / sqrt(1-ab)                  or  sqrt(1-ab) x + sqrt(ab) v_hat
@@ -143,63 +131,57 @@ class Diffusion {
   template <class Model, class OnStep = NoProgress>
   Matrix<T> sample_from(const Model& model, const Matrix<T>& text, const Padding& text_pad, const Padding& pad,
                         Matrix<T> x, Rng* rng = nullptr, OnStep&& on_step = {}) {
-    FCM_FLOW_CHECK_MODEL("fcm::Diffusion::sample", Model, T);
     pad.check_rows("Diffusion::sample x", x.rows());
     const bool stochastic = cfg_.sampler == DiffusionSampler::Ddpm || cfg_.eta > 0.0;
     if (stochastic && rng == nullptr)
       throw ConfigError("Diffusion::sample_from: DDPM and DDIM with eta > 0 need an Rng, got nullptr");
-    zero_padding(x, pad);
-    GuidedModel<T, Model> guided(model, text, text_pad, pad, x.cols(), cfg_.cfg_scale, cfg_.cfg);
-    std::vector<T> times;  // the network times of all steps, so the model can precompute per-time work
+    std::vector<T> times;  // the network times of all steps
     times.reserve(timesteps_.size());
     for (int k : timesteps_) times.push_back(static_cast<T>(network_time(k)));
-    guided.prepare_times(times);
-    out_.resize(x.rows(), x.cols());
-    x0_.resize(x.rows(), x.cols());
-    eps_.resize(x.rows(), x.cols());
-    noise_.resize(x.rows(), x.cols());
-
-    const auto gb = guided.buffers();
-    const std::array<const Matrix<T>*, 8> workspace{&out_, &x0_, &eps_, &noise_, gb[0], gb[1], gb[2], &x};
-    const int S = cfg_.steps;
-    for (int i = 0; i < S; ++i) {
-      const int k = timesteps_[static_cast<size_t>(i)];
-      const double ab = alpha_bar_[static_cast<size_t>(k)];
-      const double ap = i + 1 < S ? alpha_bar_[static_cast<size_t>(timesteps_[static_cast<size_t>(i + 1)])] : 1.0;
-      guided(x, static_cast<T>(network_time(k)), out_);
-      const T a = static_cast<T>(std::sqrt(ab)), s = static_cast<T>(std::sqrt(1.0 - ab));
-      if (cfg_.prediction == Prediction::Epsilon) {
-        eps_ = out_;
-        x0_ = (x - s * eps_) / a;
-      } else {
-        x0_ = a * x - s * out_;
-        eps_ = s * x + a * out_;
-      }
-      const double alpha = ab / ap;
-      const double var = (1.0 - ap) / (1.0 - ab) * (1.0 - alpha);  // DDPM posterior variance (beta tilde)
-      double sd = 0.0;
-      if (cfg_.sampler == DiffusionSampler::Ddpm) {
-        sd = std::sqrt(std::max(var, 0.0));
-        const T c0 = static_cast<T>(std::sqrt(ap) * (1.0 - alpha) / (1.0 - ab));
-        const T cx = static_cast<T>(std::sqrt(alpha) * (1.0 - ap) / (1.0 - ab));
-        x = c0 * x0_ + cx * x;
-      } else {
-        sd = cfg_.eta * std::sqrt(std::max(var, 0.0));
-        const T c0 = static_cast<T>(std::sqrt(ap));
-        const T ce = static_cast<T>(std::sqrt(std::max(1.0 - ap - sd * sd, 0.0)));
-        x = c0 * x0_ + ce * eps_;
-      }
-      if (sd > 0.0) {
-        detail::fill_gaussian(noise_, pad, *rng);
-        x += static_cast<T>(sd) * noise_;
-      }
-      zero_padding(x, pad);
-      on_step(SampleStep<T>{i + 1, S, x, std::span<const Matrix<T>* const>(workspace)});
-    }
-    return x;
+    for (Matrix<T>* m : {&out_, &x0_, &eps_, &noise_}) m->resize(x.rows(), x.cols());
+    return detail::guided_sampling(
+        model, text, text_pad, pad, std::move(x), cfg_, std::span<const T>(times), cfg_.steps,
+        std::array<const Matrix<T>*, 4>{&out_, &x0_, &eps_, &noise_},
+        [&](auto& guided, Matrix<T>& state, int i) { denoise_step(guided, state, i, pad, rng); },
+        std::forward<OnStep>(on_step));
   }
 
  private:
+  // Denoising step i (0-based) of x from k_i to the next step (formulas at sample_from).
+  template <class Guided>
+  void denoise_step(Guided& guided, Matrix<T>& x, int i, const Padding& pad, Rng* rng) {
+    const int k = timesteps_[static_cast<size_t>(i)];
+    const double ab = alpha_bar_[static_cast<size_t>(k)];
+    const double ap = i + 1 < cfg_.steps ? alpha_bar_[static_cast<size_t>(timesteps_[static_cast<size_t>(i + 1)])] : 1.0;
+    guided(x, static_cast<T>(network_time(k)), out_);
+    const T a = static_cast<T>(std::sqrt(ab)), s = static_cast<T>(std::sqrt(1.0 - ab));
+    if (cfg_.prediction == Prediction::Epsilon) {
+      eps_ = out_;
+      x0_ = (x - s * eps_) / a;
+    } else {
+      x0_ = a * x - s * out_;
+      eps_ = s * x + a * out_;
+    }
+    const double alpha = ab / ap;
+    const double var = (1.0 - ap) / (1.0 - ab) * (1.0 - alpha);  // DDPM posterior variance (beta tilde)
+    double sd = 0.0;
+    if (cfg_.sampler == DiffusionSampler::Ddpm) {
+      sd = std::sqrt(std::max(var, 0.0));
+      const T c0 = static_cast<T>(std::sqrt(ap) * (1.0 - alpha) / (1.0 - ab));
+      const T cx = static_cast<T>(std::sqrt(alpha) * (1.0 - ap) / (1.0 - ab));
+      x = c0 * x0_ + cx * x;
+    } else {
+      sd = cfg_.eta * std::sqrt(std::max(var, 0.0));
+      const T c0 = static_cast<T>(std::sqrt(ap));
+      const T ce = static_cast<T>(std::sqrt(std::max(1.0 - ap - sd * sd, 0.0)));
+      x = c0 * x0_ + ce * eps_;
+    }
+    if (sd > 0.0) {
+      detail::fill_gaussian(noise_, pad, *rng);
+      x += static_cast<T>(sd) * noise_;
+    }
+  }
+
   void validate() const {
     const std::string who = "Diffusion";
     if (cfg_.train_steps < 2)

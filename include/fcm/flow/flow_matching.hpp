@@ -16,6 +16,7 @@
 #include "fcm/flow/solver.hpp"
 #include "fcm/nn/loss.hpp"
 
+#include <algorithm>
 #include <array>
 #include <cmath>
 #include <concepts>
@@ -84,16 +85,22 @@ struct model_workspace<M, T, true> {
   using type = typename M::Workspace;
 };
 
-}  // namespace detail
+// The first broken clause of the VelocityModel contract as one sentence; always true, like check_solver.
+template <class M, class T>
+constexpr bool check_model() {
+  if constexpr (!ModelPrepare<M, T>)
+    static_assert(ModelPrepare<M, T>,
+                  "the model needs prepare(text, text_pad) const taking (const Matrix<T>& [B*L, E], const "
+                  "Padding&) and returning the prepared text condition by value; see docs/flow-sampling.md");
+  else
+    static_assert(ModelVelocity<M, T>,
+                  "the model needs velocity(z, pad, t, cond, out) const taking (const Matrix<T>& [B*n, D], "
+                  "const Padding&, const Matrix<T>& [B, 1], const Cond& from prepare(), Matrix<T>& out "
+                  "[B*n, D]); see docs/flow-sampling.md");
+  return true;
+}
 
-#define FCM_FLOW_CHECK_MODEL(WHO, M, T)                                                                          \
-  static_assert(::fcm::detail::ModelPrepare<M, T>,                                                               \
-                WHO ": the model needs prepare(text, text_pad) const taking (const Matrix<T>& [B*L, E], const " \
-                    "Padding&) and returning the prepared text condition by value; see docs/flow-sampling.md"); \
-  static_assert(::fcm::detail::ModelVelocity<M, T>,                                                              \
-                WHO ": the model needs velocity(z, pad, t, cond, out) const taking (const Matrix<T>& [B*n, D], " \
-                    "const Padding&, const Matrix<T>& [B, 1], const Cond& from prepare(), Matrix<T>& out "     \
-                    "[B*n, D]); see docs/flow-sampling.md")
+}  // namespace detail
 
 // ---------------------------------------------------------------------------------------------------------
 // Classifier-free guidance on one batch.
@@ -105,7 +112,7 @@ struct model_workspace<M, T, true> {
 // the batch is B.
 template <class T, class Model>
 class GuidedModel {
-  FCM_FLOW_CHECK_MODEL("fcm::GuidedModel", Model, T);
+  static_assert(detail::check_model<Model, T>());
 
  public:
   using Cond = detail::model_cond_t<Model, T>;
@@ -219,6 +226,33 @@ struct NoProgress {
   void operator()(const S&) const {}
 };
 
+namespace detail {
+
+// The sampling loop of both generators (FlowMatching, Diffusion): z [B*n, D] with padded rows set to 0,
+// guidance on `text` as cfg.cfg / cfg.cfg_scale say, the network times of all steps announced to the model
+// (so that it can precompute per-time work); then `steps` times: step(guided, z, i) advances z by step i
+// (0-based), padded rows are set to 0 again (the latent validity mask, appendix E.4) and on_step reports
+// it with every matrix the loop writes into: the generator's `buffers`, the guidance's and z.
+template <class T, class Model, class Config, size_t N, class Step, class OnStep>
+Matrix<T> guided_sampling(const Model& model, const Matrix<T>& text, const Padding& text_pad, const Padding& pad,
+                          Matrix<T> z, const Config& cfg, std::span<const T> times, int steps,
+                          const std::array<const Matrix<T>*, N>& buffers, Step&& step, OnStep&& on_step) {
+  zero_padding(z, pad);
+  GuidedModel<T, Model> guided(model, text, text_pad, pad, z.cols(), cfg.cfg_scale, cfg.cfg);
+  guided.prepare_times(times);
+  std::array<const Matrix<T>*, N + std::tuple_size_v<decltype(guided.buffers())> + 1> workspace{};
+  std::ranges::copy(guided.buffers(), std::ranges::copy(buffers, workspace.begin()).out);
+  workspace.back() = &z;
+  for (int i = 0; i < steps; ++i) {
+    step(guided, z, i);
+    zero_padding(z, pad);
+    on_step(SampleStep<T>{i + 1, steps, z, std::span<const Matrix<T>* const>(workspace)});
+  }
+  return z;
+}
+
+}  // namespace detail
+
 // What a generator hands the trainer: the network input, its time, the regression target, the text to
 // condition on (condition dropout applied) and which samples were dropped.
 template <class T>
@@ -308,6 +342,30 @@ void draw_pair_common(TrainingPair<T>& pair, const Matrix<T>& x1, const Padding&
   fill_gaussian(pair.noise, pad, rng);
 }
 
+// sample() and loss(), the same for both generators (Gen: FlowMatching, Diffusion, with kName and sample_from).
+template <class Gen, class T>
+class Generator {
+ public:
+  // The start ~ N(0, I) from `rng` (padded rows 0), then Gen::sample_from(..., &rng, on_step): z(0) integrated
+  // to z(1), or x_{K-1} denoised to x0 with DDPM's ancestral noise from the same stream. Returns [B*n, dim].
+  template <class Model, class OnStep = NoProgress>
+  Matrix<T> sample(const Model& model, const Matrix<T>& text, const Padding& text_pad, const Padding& pad,
+                   Index dim, Rng& rng, OnStep&& on_step = {}) {
+    if (dim < 1)
+      throw ShapeError(std::string(Gen::kName) + "::sample: latent dim must be >= 1, got " + std::to_string(dim));
+    Matrix<T> z(pad.rows(), dim);
+    fill_gaussian(z, pad, rng);
+    return static_cast<Gen&>(*this).sample_from(model, text, text_pad, pad, std::move(z), &rng,
+                                                std::forward<OnStep>(on_step));
+  }
+
+  // Mean over the valid rows x D of (prediction - target)^2; grad = d loss / d prediction (0 on padding).
+  // Eq. (7) writes a squared norm (a sum over D); the mean differs by the constant factor D.
+  Loss<T> loss(const Matrix<T>& prediction, const TrainingPair<T>& pair, const Padding& pad) const {
+    return masked_mse_loss(prediction, pair.target, pad);
+  }
+};
+
 }  // namespace detail
 
 struct FlowMatchingConfig {
@@ -322,10 +380,11 @@ struct FlowMatchingConfig {
 // Solver: a type such as Euler<float> (its Scalar is the model's scalar). sample() reuses the solver's stage
 // buffers across calls, so it is not const: use one generator per thread.
 template <class S>
-class FlowMatching {
+class FlowMatching : public detail::Generator<FlowMatching<S>, typename detail::solver_scalar_or<S, float>::type> {
   static_assert(detail::check_solver<S>());
 
  public:
+  static constexpr const char* kName = "FlowMatching";
   using Scalar = typename detail::solver_scalar_or<S, float>::type;
   using T = Scalar;
   using Config = FlowMatchingConfig;
@@ -364,49 +423,18 @@ class FlowMatching {
     return pair;
   }
 
-  // Mean over the valid rows x D of (prediction - target)^2; grad = d loss / d prediction (0 on padding).
-  // Eq. (7) writes a squared norm (a sum over D); the mean differs by the constant factor D.
-  Loss<T> loss(const Matrix<T>& prediction, const TrainingPair<T>& pair, const Padding& pad) const {
-    return masked_mse_loss(prediction, pair.target, pad);
-  }
-
-  // ---- sampling -------------------------------------------------------------------------------------
-  // z(0) ~ N(0, I) from `rng` (padded rows 0), integrated to t = 1. Returns z(1) [B*n, dim].
-  template <class Model, class OnStep = NoProgress>
-  Matrix<T> sample(const Model& model, const Matrix<T>& text, const Padding& text_pad, const Padding& pad,
-                   Index dim, Rng& rng, OnStep&& on_step = {}) {
-    if (dim < 1) throw ShapeError("FlowMatching::sample: latent dim must be >= 1, got " + std::to_string(dim));
-    Matrix<T> z(pad.rows(), dim);
-    detail::fill_gaussian(z, pad, rng);
-    return sample_from(model, text, text_pad, pad, std::move(z), nullptr, std::forward<OnStep>(on_step));
-  }
-
+  // ---- sampling: sample() and loss() (detail::Generator) ---------------------------------------------
   // From a given z(0) [B*n, D]. The ODE is deterministic: `rng` is unused (the diffusion sampler's DDPM
   // needs one; the argument keeps the two generators interchangeable).
   template <class Model, class OnStep = NoProgress>
   Matrix<T> sample_from(const Model& model, const Matrix<T>& text, const Padding& text_pad, const Padding& pad,
-                        Matrix<T> z, Rng* rng = nullptr, OnStep&& on_step = {}) {
-    FCM_FLOW_CHECK_MODEL("fcm::FlowMatching::sample", Model, T);
-    (void)rng;
+                        Matrix<T> z, Rng* /*rng*/ = nullptr, OnStep&& on_step = {}) {
     pad.check_rows("FlowMatching::sample z0", z.rows());
-    zero_padding(z, pad);
-    GuidedModel<T, Model> guided(model, text, text_pad, pad, z.cols(), cfg_.cfg_scale, cfg_.cfg);
-    guided.prepare_times(stage_times());
     solver_.reserve(z.rows(), z.cols());
-
-    constexpr size_t n_solver = std::tuple_size_v<decltype(solver_.buffers())>;
-    std::array<const Matrix<T>*, n_solver + 4> workspace{};
-    const auto sb = solver_.buffers();
-    const auto gb = guided.buffers();
-    for (size_t i = 0; i < n_solver; ++i) workspace[i] = sb[i];
-    for (size_t i = 0; i < gb.size(); ++i) workspace[n_solver + i] = gb[i];
-    workspace[n_solver + gb.size()] = &z;
-
-    integrate(solver_, guided, z, grid_, [&](int i, double, Matrix<T>& state) {
-      zero_padding(state, pad);  // the latent validity mask, after every solver update (appendix E.4)
-      on_step(SampleStep<T>{i, grid_.steps(), state, std::span<const Matrix<T>* const>(workspace)});
-    });
-    return z;
+    return detail::guided_sampling(
+        model, text, text_pad, pad, std::move(z), cfg_, std::span<const T>(stage_times()), grid_.steps(),
+        solver_.buffers(), [&](auto& guided, Matrix<T>& state, int i) { grid_step(solver_, guided, state, grid_, i); },
+        std::forward<OnStep>(on_step));
   }
 
  private:
