@@ -1,0 +1,123 @@
+// The learned part of stage 3 and of generation, without the training machinery: the text encoder, the
+// velocity network and the latent statistics (FlowHead), and the configuration mappings from the "flow"
+// section of a TrainConfig. Stage 3's trainer (train/flow_stage.hpp) trains it; fcm/model.hpp loads it.
+#pragma once
+
+#include "fcm/core/parameter.hpp"
+#include "fcm/core/tensor.hpp"
+#include "fcm/flow/flow_matching.hpp"
+#include "fcm/flow/transformer.hpp"
+#include "fcm/run/config.hpp"
+#include "fcm/text/vocabulary.hpp"
+#include "fcm/text/word_encoder.hpp"
+
+#include <string>
+#include <utility>
+#include <vector>
+
+namespace fcm::run {
+
+inline text::WordTextEncoderConfig word_encoder_config(const FlowStageConfig& f) {
+  text::WordTextEncoderConfig t;
+  t.dim = f.text.dim;
+  t.layers = f.text.layers;
+  t.heads = f.text.heads;
+  t.max_len = f.text.max_tokens;
+  t.dropout = f.text.dropout;
+  t.unk_dropout = f.text.unk_dropout;
+  return t;
+}
+
+inline FlowTransformerConfig flow_transformer_config(const FlowStageConfig& f, Index latent_dim) {
+  FlowTransformerConfig c;
+  c.latent_dim = latent_dim;
+  c.d_model = f.d_model;
+  c.depth = f.depth;
+  c.heads = f.heads;
+  c.mlp_ratio = f.mlp_ratio;
+  c.dropout = f.dropout;
+  c.text_dim = f.text.dim;
+  c.max_len = f.max_len;
+  return c;
+}
+
+inline FlowMatchingConfig flow_matching_config(const FlowStageConfig& f) {
+  FlowMatchingConfig m;
+  m.steps = static_cast<int>(f.sample_steps);
+  m.cfg_scale = f.cfg_scale;
+  m.cfg = f.cfg_scale != 1.0;
+  m.p_uncond = f.p_uncond;
+  if (f.time == "logit_normal") m.time = LogitNormalTime{f.logit_mean, f.logit_std};
+  else m.time = UniformTime{};
+  return m;
+}
+
+// The text encoder's vocabulary from training captions, with the stage's token limits.
+inline text::Vocabulary build_vocabulary(const std::vector<std::string>& captions, const FlowStageConfig& f) {
+  text::VocabularyConfig vc;
+  vc.min_count = f.text.min_count;
+  vc.max_tokens = f.text.max_tokens;
+  return text::Vocabulary::build(captions, vc);
+}
+
+// The learned part of stage 3: the text encoder, the velocity network and the latent statistics.
+template <class Block>
+class FlowHead {
+ public:
+  using Network = FlowTransformer<Block>;
+  using T = typename Network::Scalar;
+  using Scalar = T;
+
+  FlowHead(text::Vocabulary vocab, const FlowStageConfig& f, Index latent_dim)
+      : cfg_(f),
+        text_(std::move(vocab), word_encoder_config(f)),
+        net_(flow_transformer_config(f, latent_dim)),
+        mean_("latent_mean", {1, latent_dim}, Init::zeros()),
+        std_("latent_std", {1, latent_dim}, Init::ones()) {
+    mean_.trainable = false;
+    std_.trainable = false;
+    std_.value.setOnes();
+  }
+
+  const FlowStageConfig& config() const { return cfg_; }
+  Index latent_dim() const { return mean_.value.cols(); }
+  const text::WordTextEncoder<T>& text_encoder() const { return text_; }
+  text::WordTextEncoder<T>& text_encoder() { return text_; }
+  const Network& network() const { return net_; }
+  Network& network() { return net_; }
+
+  void set_latent_statistics(const RowVector<double>& mean, const RowVector<double>& stddev) {
+    require_shape("FlowHead latent mean", mean.rows(), mean.cols(), 1, latent_dim());
+    require_shape("FlowHead latent std", stddev.rows(), stddev.cols(), 1, latent_dim());
+    if (!(stddev.array() > 0).all()) throw ShapeError("FlowHead: every latent std must be > 0");
+    mean_.value = mean.cast<T>();
+    std_.value = stddev.cast<T>();
+  }
+  // z [B*n, latent_dim] in the representation's units <-> the flow's unit-scale space; padded rows stay 0.
+  Matrix<T> normalize_latent(const Matrix<T>& z, const Padding& pad) const {
+    Matrix<T> out = ((z.rowwise() - mean_.value.row(0)).array().rowwise() / std_.value.row(0).array()).matrix();
+    zero_padding(out, pad);
+    return out;
+  }
+  Matrix<T> denormalize_latent(const Matrix<T>& z, const Padding& pad) const {
+    Matrix<T> out = ((z.array().rowwise() * std_.value.row(0).array()).rowwise() + mean_.value.row(0).array()).matrix();
+    zero_padding(out, pad);
+    return out;
+  }
+
+  template <class F>
+  void visit_parameters(F&& f, const std::string& prefix = "") {
+    text_.visit_parameters(f, prefix + "text.");
+    net_.visit_parameters(f, prefix + "flow.");
+    f(prefix + mean_.name, mean_);
+    f(prefix + std_.name, std_);
+  }
+
+ private:
+  FlowStageConfig cfg_;
+  text::WordTextEncoder<T> text_;
+  Network net_;
+  Parameter<T> mean_, std_;
+};
+
+}  // namespace fcm::run
