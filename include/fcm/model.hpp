@@ -33,15 +33,16 @@
 #include "fcm/flow/diffusion.hpp"
 #include "fcm/flow/flow_matching.hpp"
 #include "fcm/flow/solver.hpp"
-#include "fcm/io/atomic_file.hpp"
 #include "fcm/io/checkpoint.hpp"
 #include "fcm/motion/features.hpp"
 #include "fcm/repr/representation.hpp"
 #include "fcm/repr/vae.hpp"
+#include "fcm/run/config.hpp"
+#include "fcm/run/directory.hpp"
+#include "fcm/run/flow_head.hpp"
+#include "fcm/run/kinds.hpp"
 #include "fcm/text/vocabulary.hpp"
 #include "fcm/train/autoencoder.hpp"
-#include "fcm/train/config.hpp"
-#include "fcm/train/flow_head.hpp"
 
 #include <algorithm>
 #include <chrono>
@@ -91,20 +92,17 @@ template <class>
 inline constexpr bool always_false = false;
 
 template <class R>
-constexpr train::RepresentationKind representation_kind() {
-  using T = typename R::Scalar;
-  if constexpr (std::is_same_v<R, HybridRepr<T>>) return train::RepresentationKind::Hybrid;
-  else if constexpr (std::is_same_v<R, LatentOnlyRepr<T>>) return train::RepresentationKind::Latent;
-  else if constexpr (std::is_same_v<R, TokenOnlyRepr<T>>) return train::RepresentationKind::Token;
-  else static_assert(always_false<R>, "fcm::Model: R must be HybridRepr<T>, LatentOnlyRepr<T> or TokenOnlyRepr<T> (what a run directory records)");
+constexpr run::RepresentationKind representation_kind() {
+  constexpr auto kind = run::kind_of<run::RepresentationKind, R>();
+  static_assert(kind.has_value(), "fcm::Model: R must be HybridRepr<T>, LatentOnlyRepr<T> or TokenOnlyRepr<T> (what a run directory records)");
+  return *kind;
 }
 
 template <class Block>
-constexpr train::FlowBlockKind block_kind() {
-  using T = typename Block::Scalar;
-  if constexpr (std::is_same_v<Block, OrbitBlock<T>>) return train::FlowBlockKind::Orbit;
-  else if constexpr (std::is_same_v<Block, NovaBlock<T>>) return train::FlowBlockKind::Nova;
-  else static_assert(always_false<Block>, "fcm::Model: Block must be OrbitBlock<T> or NovaBlock<T>");
+constexpr run::FlowBlockKind block_kind() {
+  constexpr auto kind = run::kind_of<run::FlowBlockKind, Block>();
+  static_assert(kind.has_value(), "fcm::Model: Block must be OrbitBlock<T> or NovaBlock<T>");
+  return *kind;
 }
 
 // How each generator is built from the run's stage-3 configuration and the call's options.
@@ -119,8 +117,8 @@ struct GeneratorTraits<FlowMatching<S>> {
   static constexpr bool stochastic = false;
   static constexpr const char* objective = "flow_matching";
   static std::string name() { return std::string("flow matching, ") + S::name; }
-  static FlowMatching<S> make(const train::FlowStageConfig& f, int steps, double cfg_scale) {
-    FlowMatchingConfig c = train::flow_matching_config(f);
+  static FlowMatching<S> make(const run::FlowStageConfig& f, int steps, double cfg_scale) {
+    FlowMatchingConfig c = run::flow_matching_config(f);
     c.steps = steps;
     c.cfg_scale = cfg_scale;
     c.cfg = cfg_scale != 1.0;
@@ -134,7 +132,7 @@ struct GeneratorTraits<Diffusion<T>> {
   static constexpr bool stochastic = true;
   static constexpr const char* objective = "diffusion";
   static std::string name() { return "diffusion (DDPM)"; }
-  static Diffusion<T> make(const train::FlowStageConfig& f, int steps, double cfg_scale) {
+  static Diffusion<T> make(const run::FlowStageConfig& f, int steps, double cfg_scale) {
     DiffusionConfig c;
     c.steps = steps;
     c.cfg_scale = cfg_scale;
@@ -143,13 +141,6 @@ struct GeneratorTraits<Diffusion<T>> {
     return Diffusion<T>(c);
   }
 };
-
-// dir / name must be a file; the message names both.
-inline void require_file(const std::filesystem::path& dir, const std::string& name, const std::string& hint = "") {
-  std::error_code ec;
-  if (!std::filesystem::is_regular_file(dir / name, ec))
-    throw IoError("model directory '" + dir.string() + "': no " + name + (hint.empty() ? "" : " (" + hint + ")"));
-}
 
 // One 64-bit value from several seeds (splitmix64 steps), for the batch-wide diffusion noise stream.
 inline std::uint64_t mix_seeds(const std::vector<GenerateRequest>& req) {
@@ -178,69 +169,61 @@ class Model {
   using Repr = R;
   using BlockType = Block;
   using GeneratorType = Generator;
-  using Head = train::FlowHead<Block>;
+  using Head = run::FlowHead<Block>;
   using Request = GenerateRequest;
   using Options = GenerateOptions;
   static_assert(std::is_same_v<Scalar, typename Block::Scalar> && std::is_same_v<Scalar, typename Traits::Scalar>,
                 "fcm::Model: the representation, the block and the generator must use the same scalar");
 
-  // A run directory written by `flowcomotion train` (stages 1, optionally 2, and 3):
-  //   config.json, Mean.npy, Std.npy, stage2/model.safetensors (else stage1/), stage3/{model.safetensors,
-  //   vocabulary.json, config.json}
+  // A run directory written by `flowcomotion train` (stages 1, optionally 2, and 3; its layout is
+  // fcm/run/directory.hpp's), using stage 2's autoencoder when there is one.
   // Throws IoError for a missing directory or file, FormatError / ConfigError (from the readers) for a
   // corrupt one, ConfigError when the run's representation, block or training objective
   // is not this type's; every message names the file.
   static Model load(const std::filesystem::path& dir) {
-    namespace fs = std::filesystem;
-    using model_detail::require_file;
-    std::error_code ec;
-    if (!fs::is_directory(dir, ec)) throw IoError("model directory '" + dir.string() + "': not a directory");
-    const fs::path top = dir / "config.json", s3 = dir / "stage3";
-    require_file(dir, "config.json", "not a run directory written by flowcomotion train");
-    const train::TrainConfig recorded = train::load_config(top);
-    require_file(dir, "stage3/config.json", "stage 3 has not been trained: flowcomotion train --stage 3");
-    const train::TrainConfig cfg = train::load_config(s3 / "config.json");
-    const auto kind = model_detail::representation_kind<R>();
+    const auto [recorded, cfg] = run::load_configs(dir);
+    constexpr run::RepresentationKind kind = model_detail::representation_kind<R>();
+    constexpr run::FlowBlockKind block_kind = model_detail::block_kind<Block>();
     if (recorded.representation != kind)
       throw ConfigError("model directory '" + dir.string() + "': config.json records representation '" +
-                                  train::to_string(recorded.representation) + "', this model type is '" +
-                                  train::to_string(kind) + "'");
-    if (train::to_json(recorded)["model"] != train::to_json(cfg)["model"] || cfg.representation != kind)
+                                  run::to_string(recorded.representation) + "', this model type is '" +
+                                  run::to_string(kind) + "'");
+    if (run::to_json(recorded)["model"] != run::to_json(cfg)["model"] || cfg.representation != kind)
       throw FormatError("model directory '" + dir.string() + "': stage3/config.json records another representation "
                         "model than config.json (stage 3 was trained on a different run)");
     if (recorded.data.feat_bias != cfg.data.feat_bias)
       throw FormatError("model directory '" + dir.string() + "': stage3/config.json has data.feat_bias " +
                         std::to_string(cfg.data.feat_bias) + ", config.json " + std::to_string(recorded.data.feat_bias) +
                         " (stage 3's latents came from differently normalised features)");
-    if (cfg.flow.block != model_detail::block_kind<Block>())
+    if (cfg.flow.block != block_kind)
       throw ConfigError("model directory '" + dir.string() + "': stage3/config.json records flow.block '" +
-                                  train::to_string(cfg.flow.block) + "', this model type is '" +
-                                  train::to_string(model_detail::block_kind<Block>()) + "'");
+                                  run::to_string(cfg.flow.block) + "', this model type is '" +
+                                  run::to_string(block_kind) + "'");
 
-    const int ae_stage = fs::is_regular_file(dir / "stage2" / "model.safetensors", ec) ? 2 : 1;
-    const fs::path ae_file = dir / ("stage" + std::to_string(ae_stage)) / "model.safetensors";
-    require_file(dir, "stage" + std::to_string(ae_stage) + "/model.safetensors",
-                 "neither stage2/ nor stage1/ holds a trained representation");
-    require_file(dir, "Mean.npy");
-    require_file(dir, "Std.npy");
-    require_file(dir, "stage3/vocabulary.json");
-    require_file(dir, "stage3/model.safetensors", "stage 3 has not been trained: flowcomotion train --stage 3");
+    const int ae_stage = run::autoencoder_stage(dir);
+    const std::string ae_file = run::stage_file(ae_stage, run::kModelFile);
+    const std::string head_file = run::stage_file(3, run::kModelFile);
+    run::require_file(dir, ae_file, "neither stage2/ nor stage1/ holds a trained representation");
+    run::require_file(dir, run::kMeanFile);
+    run::require_file(dir, run::kStdFile);
+    run::require_file(dir, run::stage_file(3, run::kVocabularyFile));
+    run::require_file(dir, head_file, "stage 3 has not been trained: flowcomotion train --stage 3");
 
     Model m;
     m.dir_ = dir;
     m.cfg_ = cfg;
-    m.ae_file_ = ae_file;
+    m.ae_file_ = dir / ae_file;
     m.ae_stage_ = ae_stage;
-    m.norm_ = std::make_unique<motion::Normalizer>(
-        motion::Normalizer::load(dir / "Mean.npy", dir / "Std.npy").with_feature_bias(recorded.data.feat_bias));
+    m.norm_ = std::make_unique<motion::Normalizer>(run::load_normalizer(dir, recorded.data.feat_bias));
     m.ae_ = std::make_unique<train::Autoencoder<R>>(cfg.model);
-    load_module<Scalar>(ae_file, *m.ae_);
-    m.head_ = std::make_unique<Head>(text::Vocabulary::load(s3 / "vocabulary.json"), cfg.flow, cfg.model.z_dim());
-    const auto meta = load_module<Scalar>(s3 / "model.safetensors", *m.head_);
+    load_module<Scalar>(m.ae_file_, *m.ae_);
+    m.head_ = std::make_unique<Head>(text::Vocabulary::load(dir / run::stage_file(3, run::kVocabularyFile)), cfg.flow,
+                                     cfg.model.z_dim());
+    const auto meta = load_module<Scalar>(dir / head_file, *m.head_);
     const auto block = meta.find("block");
-    if (block != meta.end() && block->second != train::to_string(cfg.flow.block))
-      throw FormatError("checkpoint '" + (s3 / "model.safetensors").string() + "': metadata block '" + block->second +
-                        "' differs from stage3/config.json's flow.block '" + train::to_string(cfg.flow.block) + "'");
+    if (block != meta.end() && block->second != run::to_string(cfg.flow.block))
+      throw FormatError("checkpoint '" + (dir / head_file).string() + "': metadata block '" + block->second +
+                        "' differs from stage3/config.json's flow.block '" + run::to_string(cfg.flow.block) + "'");
     // The CLI's stage 3 trains flow matching and records no objective; a head trained otherwise must say so.
     const auto obj = meta.find("objective");
     const std::string objective = obj == meta.end() ? "flow_matching" : obj->second;
@@ -325,7 +308,7 @@ class Model {
   int threads() const { return head_->network().threads(); }
 
   // ---- the stages, for research ---------------------------------------------------------------------
-  const train::TrainConfig& config() const { return cfg_; }  // stage 3's (its "flow" section is the head's)
+  const run::TrainConfig& config() const { return cfg_; }  // stage 3's (its "flow" section is the head's)
   const std::filesystem::path& directory() const { return dir_; }
   const std::filesystem::path& autoencoder_file() const { return ae_file_; }
   int autoencoder_stage() const { return ae_stage_; }  // 2, or 1 when the run has no stage 2
@@ -363,7 +346,7 @@ class Model {
 
   std::filesystem::path dir_, ae_file_;
   int ae_stage_ = 0;
-  train::TrainConfig cfg_;
+  run::TrainConfig cfg_;
   std::unique_ptr<motion::Normalizer> norm_;
   std::unique_ptr<train::Autoencoder<R>> ae_;
   std::unique_ptr<Head> head_;
@@ -390,30 +373,25 @@ class AnyModel {
   using Options = GenerateOptions;
 
   static const std::vector<std::string>& solvers() {
-    static const std::vector<std::string> s = {"euler", "heun", "midpoint", "rk4"};
+    static const std::vector<std::string> s(kSolverNames.begin(), kSolverNames.end());
     return s;
   }
 
-  // solver: "euler" | "heun" | "midpoint" | "rk4", or "" for the run's flow.solver.
+  // solver: one of kSolverNames (flow/solver.hpp), or "" for the run's flow.solver.
   static AnyModel load(const std::filesystem::path& dir, const std::string& solver = "") {
-    if (!solver.empty() && std::find(solvers().begin(), solvers().end(), solver) == solvers().end())
-      throw ConfigError("solver '" + solver + "' (expected euler, heun, midpoint or rk4)");
-    std::error_code ec;
-    if (!std::filesystem::is_directory(dir, ec))
-      throw IoError("model directory '" + dir.string() + "': not a directory");
-    model_detail::require_file(dir, "config.json", "not a run directory written by flowcomotion train");
-    model_detail::require_file(dir, "stage3/config.json",
-                               "stage 3 has not been trained: flowcomotion train --stage 3");
-    const train::TrainConfig top = train::load_config(dir / "config.json");
-    const train::TrainConfig s3 = train::load_config(dir / "stage3" / "config.json");
-    const std::string name = solver.empty() ? s3.flow.solver : solver;
+    if (!solver.empty()) visit_solver<float>(solver, [](auto) {});  // a bad name is reported before any file
+    const auto [recorded, s3] = run::load_configs(dir);
     AnyModel out;
-    out.solver_ = name;
-    switch (top.representation) {
-      case train::RepresentationKind::Hybrid: out.impl_ = pick_block<HybridRepr<float>>(dir, s3, name); break;
-      case train::RepresentationKind::Latent: out.impl_ = pick_block<LatentOnlyRepr<float>>(dir, s3, name); break;
-      case train::RepresentationKind::Token: out.impl_ = pick_block<TokenOnlyRepr<float>>(dir, s3, name); break;
-    }
+    out.solver_ = solver.empty() ? s3.flow.solver : solver;
+    out.impl_ = run::visit_representation<float>(recorded.representation, [&](auto repr) {
+      return run::visit_block<float>(s3.flow.block, [&](auto block) {
+        return visit_solver<float>(out.solver_, [&](auto solver_type) -> std::unique_ptr<Concept> {
+          using M = Model<typename decltype(repr)::type, typename decltype(block)::type,
+                          FlowMatching<typename decltype(solver_type)::type>>;
+          return std::make_unique<Impl<M>>(M::load(dir));
+        });
+      });
+    });
     return out;
   }
 
@@ -425,7 +403,7 @@ class AnyModel {
   }
   Index min_frames() const { return impl_->min_frames(); }
   Index max_frames() const { return impl_->max_frames(); }
-  const train::TrainConfig& config() const { return impl_->config(); }
+  const run::TrainConfig& config() const { return impl_->config(); }
   const std::string& solver() const { return solver_; }
   // "hybrid representation (stage 2), orbit block, flow matching, euler"
   std::string description() const { return impl_->description(); }
@@ -437,7 +415,7 @@ class AnyModel {
     virtual std::vector<Generated> generate_batch(const std::vector<Request>&, const Options&) const = 0;
     virtual Index min_frames() const = 0;
     virtual Index max_frames() const = 0;
-    virtual const train::TrainConfig& config() const = 0;
+    virtual const run::TrainConfig& config() const = 0;
     virtual std::string description() const = 0;
     virtual void set_threads(int) = 0;
   };
@@ -449,33 +427,15 @@ class AnyModel {
     }
     Index min_frames() const override { return model.min_frames(); }
     Index max_frames() const override { return model.max_frames(); }
-    const train::TrainConfig& config() const override { return model.config(); }
+    const run::TrainConfig& config() const override { return model.config(); }
     std::string description() const override {
-      return train::to_string(model.config().representation) + " representation (stage " +
-             std::to_string(model.autoencoder_stage()) + "), " + train::to_string(model.config().flow.block) +
+      return run::to_string(model.config().representation) + " representation (stage " +
+             std::to_string(model.autoencoder_stage()) + "), " + run::to_string(model.config().flow.block) +
              " block, " + M::generator_name();
     }
     void set_threads(int t) override { model.set_threads(t); }
     M model;
   };
-
-  template <class R, class Block>
-  static std::unique_ptr<Concept> pick_solver(const std::filesystem::path& dir, const std::string& solver) {
-    if (solver == "heun") return std::make_unique<Impl<Model<R, Block, FlowMatching<Heun<float>>>>>(
-        Model<R, Block, FlowMatching<Heun<float>>>::load(dir));
-    if (solver == "midpoint") return std::make_unique<Impl<Model<R, Block, FlowMatching<Midpoint<float>>>>>(
-        Model<R, Block, FlowMatching<Midpoint<float>>>::load(dir));
-    if (solver == "rk4") return std::make_unique<Impl<Model<R, Block, FlowMatching<RK4<float>>>>>(
-        Model<R, Block, FlowMatching<RK4<float>>>::load(dir));
-    return std::make_unique<Impl<Model<R, Block, FlowMatching<Euler<float>>>>>(
-        Model<R, Block, FlowMatching<Euler<float>>>::load(dir));
-  }
-  template <class R>
-  static std::unique_ptr<Concept> pick_block(const std::filesystem::path& dir, const train::TrainConfig& s3,
-                                             const std::string& solver) {
-    if (s3.flow.block == train::FlowBlockKind::Nova) return pick_solver<R, NovaBlock<float>>(dir, solver);
-    return pick_solver<R, OrbitBlock<float>>(dir, solver);
-  }
 
   std::string solver_;
   std::unique_ptr<Concept> impl_;
