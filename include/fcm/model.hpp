@@ -37,12 +37,12 @@
 #include "fcm/motion/features.hpp"
 #include "fcm/repr/representation.hpp"
 #include "fcm/repr/vae.hpp"
+#include "fcm/run/autoencoder.hpp"
 #include "fcm/run/config.hpp"
 #include "fcm/run/directory.hpp"
 #include "fcm/run/flow_head.hpp"
 #include "fcm/run/kinds.hpp"
 #include "fcm/text/vocabulary.hpp"
-#include "fcm/train/autoencoder.hpp"
 
 #include <algorithm>
 #include <chrono>
@@ -215,7 +215,7 @@ class Model {
     m.ae_file_ = dir / ae_file;
     m.ae_stage_ = ae_stage;
     m.norm_ = std::make_unique<motion::Normalizer>(run::load_normalizer(dir, recorded.data.feat_bias));
-    m.ae_ = std::make_unique<train::Autoencoder<R>>(cfg.model);
+    m.ae_ = std::make_unique<run::Autoencoder<R>>(cfg.model);
     load_module<Scalar>(m.ae_file_, *m.ae_);
     m.head_ = std::make_unique<Head>(text::Vocabulary::load(dir / run::stage_file(3, run::kVocabularyFile)), cfg.flow,
                                      cfg.model.z_dim());
@@ -312,8 +312,8 @@ class Model {
   const std::filesystem::path& directory() const { return dir_; }
   const std::filesystem::path& autoencoder_file() const { return ae_file_; }
   int autoencoder_stage() const { return ae_stage_; }  // 2, or 1 when the run has no stage 2
-  const train::Autoencoder<R>& autoencoder() const { return *ae_; }
-  train::Autoencoder<R>& autoencoder() { return *ae_; }
+  const run::Autoencoder<R>& autoencoder() const { return *ae_; }
+  run::Autoencoder<R>& autoencoder() { return *ae_; }
   R& representation() { return ae_->representation(); }
   const Head& head() const { return *head_; }
   // Writable access drops the network's pinned packed weights (FlowTransformer::pin_weights), so sampling
@@ -348,7 +348,7 @@ class Model {
   int ae_stage_ = 0;
   run::TrainConfig cfg_;
   std::unique_ptr<motion::Normalizer> norm_;
-  std::unique_ptr<train::Autoencoder<R>> ae_;
+  std::unique_ptr<run::Autoencoder<R>> ae_;
   std::unique_ptr<Head> head_;
 };
 

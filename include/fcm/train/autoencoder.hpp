@@ -8,8 +8,7 @@
 //            encoder, representation (and so coupling) frozen: run in evaluation mode (no dropout, no
 //            reparameterisation noise: rng nullptr), no gradient into them, no codebook update.
 //
-// Parameter names: "encoder.*", "repr.*", "decoder.*" (the codebook's EMA state is under repr.quantizer.*
-// and non-trainable, so a checkpoint of the module holds it and AdamW skips it).
+// The modules, encode / decode and the parameter names are run::Autoencoder's (fcm/run/autoencoder.hpp).
 #pragma once
 
 #include "fcm/core/error.hpp"
@@ -19,6 +18,7 @@
 #include "fcm/repr/kinematic_loss.hpp"
 #include "fcm/repr/representation.hpp"
 #include "fcm/repr/vae.hpp"
+#include "fcm/run/autoencoder.hpp"
 #include "fcm/train/config.hpp"
 #include "fcm/train/distiller.hpp"
 
@@ -26,45 +26,6 @@
 #include <type_traits>
 
 namespace fcm::train {
-
-template <class R>
-typename R::Config representation_config(const ModelConfig& m) {
-  using C = typename R::Config;
-  C c;
-  if constexpr (requires { C::make(m.d_model, m.token_dim, m.latent_dim); }) {
-    c = C::make(m.d_model, m.token_dim, m.latent_dim);  // Hybrid: token_dim + latent_dim
-  } else {
-    c = C::make(m.d_model, m.z_dim());  // one branch carries the whole width (Table 3)
-  }
-  if constexpr (requires { c.quantizer.codebook_size; c.quantizer.scales; }) {
-    c.quantizer.codebook_size = m.codebook_size;
-    c.quantizer.scales = m.scales;
-  }
-  return c;
-}
-
-inline MotionEncoderConfig encoder_config(const ModelConfig& m) {
-  MotionEncoderConfig e;
-  e.d_model = m.d_model;
-  e.layers = m.layers;
-  e.heads = m.heads;
-  e.mlp_hidden = m.mlp_hidden;
-  e.dropout = m.dropout;
-  e.max_latent_len = m.max_latent_len;
-  return e;
-}
-
-inline MotionDecoderConfig decoder_config(const ModelConfig& m) {
-  MotionDecoderConfig d;
-  d.latent = m.z_dim();
-  d.d_model = m.d_model;
-  d.layers = m.layers;
-  d.heads = m.heads;
-  d.mlp_hidden = m.mlp_hidden;
-  d.dropout = m.dropout;
-  d.max_latent_len = m.max_latent_len;
-  return d;
-}
 
 // Unweighted values of every loss term of one batch, and the codebook statistics.
 struct StepLosses {
@@ -77,10 +38,12 @@ struct StepLosses {
 };
 
 template <class R>
-class Autoencoder {
+class Autoencoder : public run::Autoencoder<R> {
+  using Base = run::Autoencoder<R>;
+  using Base::decoder_, Base::encoder_, Base::repr_;
+
  public:
-  using T = typename R::Scalar;
-  using Repr = R;
+  using T = typename Base::T;
 
   struct Context {
     typename MotionEncoder<T>::Context encoder;
@@ -89,10 +52,7 @@ class Autoencoder {
     bool has_repr = false;  // false in stage 2: nothing for update_codebook
   };
 
-  explicit Autoencoder(const ModelConfig& m)
-      : cfg_(m), encoder_(encoder_config(m)), repr_(representation_config<R>(m)), decoder_(decoder_config(m)) {}
-
-  const ModelConfig& config() const { return cfg_; }
+  using Base::Base;
 
   // Stage 2: freeze encoder and representation (the coupling is inside it). Stage 1 leaves every flag as
   // the modules set it (the codebook's EMA state stays non-trainable).
@@ -105,20 +65,6 @@ class Autoencoder {
     }
   }
   int stage() const { return stage_; }
-
-  // x [B*T, 263] normalised features -> z [B*n, z_dim] (evaluation mode when rng is nullptr).
-  Matrix<T> encode(const Matrix<T>& x, const Padding& frames, Rng* rng = nullptr) const {
-    return encode_output(x, frames, rng).z;
-  }
-  // The same with everything the representation reports (token ids per scale, mu / logvar, losses).
-  typename R::Output encode_output(const Matrix<T>& x, const Padding& frames, Rng* rng = nullptr) const {
-    const Matrix<T> h = encoder_.forward(x, frames, rng, nullptr);
-    return repr_.forward(h, encoder_.latent_padding(frames), rng, nullptr);
-  }
-  Matrix<T> decode(const Matrix<T>& z, const Padding& frames, Rng* rng = nullptr) const {
-    return decoder_.forward(z, frames, rng, nullptr);
-  }
-  Matrix<T> reconstruct(const Matrix<T>& x, const Padding& frames) const { return decode(encode(x, frames), frames); }
 
   // One batch: forward, the stage's loss, backward through everything trainable (gradients ACCUMULATE).
   // distill (stage 1, a representation with a latent branch, training mode): adds lambda_dis(step) * dis and
@@ -172,23 +118,8 @@ class Autoencoder {
     if (ctx.has_repr) repr_.update_codebook(ctx.repr, rng);
   }
 
-  template <class F>
-  void visit_parameters(F&& f, const std::string& prefix = "") {
-    encoder_.visit_parameters(f, prefix + "encoder.");
-    repr_.visit_parameters(f, prefix + "repr.");
-    decoder_.visit_parameters(f, prefix + "decoder.");
-  }
-
-  MotionEncoder<T>& encoder() { return encoder_; }
-  R& representation() { return repr_; }
-  MotionDecoder<T>& decoder() { return decoder_; }
-
  private:
-  ModelConfig cfg_;
   int stage_ = 1;
-  MotionEncoder<T> encoder_;
-  R repr_;
-  MotionDecoder<T> decoder_;
 };
 
 }  // namespace fcm::train
