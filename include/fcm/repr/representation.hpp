@@ -22,14 +22,24 @@
 #include "fcm/repr/quantizer.hpp"
 
 #include <string>
+#include <string_view>
 #include <type_traits>
 #include <utility>
 
-// One sentence per broken clause of a slot's contract (the ensmallen way: the first error says what to fix).
+// One sentence per clause of a slot's contract, asserted in each representation's class body (the ensmallen
+// way: the first error says what to fix). Macros because a static_assert message must be one string literal
+// and each sentence starts with the representation's name (WHO); all are #undef'd at the end of this file.
+#define FCM_REPR_CHECK_TYPES(WHO, SLOT, X)                                                                         \
+  static_assert(::fcm::detail::ComponentTypes<X>,                                                                  \
+                WHO ": the " SLOT " slot needs a nested default-constructible Context, a config struct (a nested " \
+                    "Config or a config() accessor) and a constructor from const Config&; see docs/repr.md")
+#define FCM_REPR_CHECK_PARAMETERS(WHO, SLOT, X, T)                                                                 \
+  static_assert(::fcm::HasParameters<X, T>, WHO ": the " SLOT " slot needs template <class F> void "               \
+                                                "visit_parameters(F&& f, const std::string& prefix) over "          \
+                                                "Parameter<T>; see docs/conventions.md")
+
 #define FCM_REPR_CHECK_QUANTIZER(WHO, Q, T)                                                                        \
-  static_assert(::fcm::detail::ComponentTypes<Q>,                                                                  \
-                WHO ": the Quantizer slot needs a nested default-constructible Context, a config struct (a nested " \
-                    "Config or a config() accessor) and a constructor from const Config&; see docs/repr.md");      \
+  FCM_REPR_CHECK_TYPES(WHO, "Quantizer", Q);                                                                       \
   static_assert(::fcm::detail::QuantizerForward<Q, T>,                                                             \
                 WHO ": the Quantizer slot needs forward(z_e, padding, rng, ctx) const taking (const Matrix<T>&, "  \
                     "const Padding&, Rng*, Context*) and returning a struct with Matrix<T> z_q and T commit_loss; " \
@@ -40,14 +50,10 @@
   static_assert(::fcm::detail::QuantizerUpdate<Q>,                                                                 \
                 WHO ": the Quantizer slot needs update_codebook(ctx, rng) taking (const Context&, Rng&); "         \
                     "see docs/repr.md");                                                                           \
-  static_assert(::fcm::HasParameters<Q, T>,                                                                        \
-                WHO ": the Quantizer slot needs template <class F> void visit_parameters(F&& f, const "            \
-                    "std::string& prefix) over Parameter<T>; see docs/conventions.md")
+  FCM_REPR_CHECK_PARAMETERS(WHO, "Quantizer", Q, T)
 
 #define FCM_REPR_CHECK_LATENT(WHO, G, T)                                                                           \
-  static_assert(::fcm::detail::ComponentTypes<G>,                                                                  \
-                WHO ": the LatentBranch slot needs a nested default-constructible Context, a config struct (a "    \
-                    "nested Config or a config() accessor) and a constructor from const Config&; see docs/repr.md"); \
+  FCM_REPR_CHECK_TYPES(WHO, "LatentBranch", G);                                                                    \
   static_assert(::fcm::detail::LatentBranchForward<G, T>,                                                          \
                 WHO ": the LatentBranch slot needs forward(h, padding, rng, ctx) const taking (const Matrix<T>&, " \
                     "const Padding&, Rng*, Context*) and returning a struct with Matrix<T> z_c, mu, logvar and "   \
@@ -55,23 +61,17 @@
   static_assert(::fcm::detail::LatentBranchBackward<G, T>,                                                         \
                 WHO ": the LatentBranch slot needs backward(ctx, dz_c, kl_weight) taking (const Context&, "        \
                     "const Matrix<T>&, double) and returning dh as Matrix<T>; see docs/repr.md");                  \
-  static_assert(::fcm::HasParameters<G, T>,                                                                        \
-                WHO ": the LatentBranch slot needs template <class F> void visit_parameters(F&& f, const "         \
-                    "std::string& prefix) over Parameter<T>; see docs/conventions.md")
+  FCM_REPR_CHECK_PARAMETERS(WHO, "LatentBranch", G, T)
 
 #define FCM_REPR_CHECK_COUPLING(WHO, C, T)                                                                         \
-  static_assert(::fcm::detail::ComponentTypes<C>,                                                                  \
-                WHO ": the Coupling slot needs a nested default-constructible Context, a config struct (a nested "  \
-                    "Config or a config() accessor) and a constructor from const Config&; see docs/repr.md");      \
+  FCM_REPR_CHECK_TYPES(WHO, "Coupling", C);                                                                        \
   static_assert(::fcm::detail::CouplingForward<C, T>,                                                              \
                 WHO ": the Coupling slot needs forward(z_q, z_c, ctx) const taking (const Matrix<T>&, const "      \
                     "Matrix<T>&, Context*) and returning z as Matrix<T>; see docs/repr.md");                       \
   static_assert(::fcm::detail::CouplingBackward<C, T>,                                                             \
                 WHO ": the Coupling slot needs backward(ctx, dz) taking (const Context&, const Matrix<T>&) and "   \
                     "returning a struct with Matrix<T> dz_q and dz_c; see docs/repr.md");                          \
-  static_assert(::fcm::HasParameters<C, T>,                                                                        \
-                WHO ": the Coupling slot needs template <class F> void visit_parameters(F&& f, const "             \
-                    "std::string& prefix) over Parameter<T>; see docs/conventions.md")
+  FCM_REPR_CHECK_PARAMETERS(WHO, "Coupling", C, T)
 
 #define FCM_REPR_CHECK_SCALAR(WHO, X, T)                                                                           \
   static_assert(std::is_same_v<typename ::fcm::detail::scalar_or<X, T>::type, T>,                                  \
@@ -116,17 +116,11 @@ CC coupling_config(Index token_dim, Index latent_dim) {
   return c;
 }
 
-inline void require_dim(const std::string& who, const std::string& what, Index got, Index want) {
-  if (got != want)
-    throw ShapeError(who + ": " + what + " is " + std::to_string(got) + " but must be " + std::to_string(want));
-}
 // The dimensions a component reports, if it reports them (-1: it does not).
 template <class Q>
 Index quantizer_code_dim(const Q& q) {
-  if constexpr (requires { { q.config().code_dim } -> std::convertible_to<Index>; })
-    return q.config().code_dim;
-  else
-    return -1;
+  if constexpr (requires { { q.config().code_dim } -> std::convertible_to<Index>; }) return q.config().code_dim;
+  else return -1;
 }
 template <class G>
 Index latent_in_dim(const G& g) {
@@ -144,7 +138,42 @@ Index coupling_dim(const C& c, int which) {
     return -1;
 }
 inline void require_reported(const std::string& who, const std::string& what, Index got, Index want) {
-  if (got >= 0) require_dim(who, what, got, want);
+  if (got >= 0 && got != want)
+    throw ShapeError(who + ": " + what + " is " + std::to_string(got) + " but must be " + std::to_string(want));
+}
+
+// What a Quantizer's or a LatentBranch's forward(x, padding, rng, ctx) returns.
+template <class X, class T>
+using branch_output_t = std::remove_cvref_t<decltype(std::declval<const X&>().forward(
+    std::declval<const Matrix<T>&>(), std::declval<const Padding&>(), std::declval<Rng*>(),
+    std::declval<typename X::Context*>()))>;
+
+// Every representation's forward around its own branches, which `branches(out)` runs on h to fill out.z and
+// the branch outputs: the shape checks, z's padded rows set to exactly 0 (a coupling's norms and biases would
+// otherwise fill them), the unweighted losses of the branches it has, and the padding for backward.
+template <class Output, class T, class Context, class Branches>
+Output forward_skeleton(std::string_view h_what, std::string_view z_what, const Matrix<T>& h, Index in_dim,
+                        Index out_dim, const Padding& pad, Context* ctx, Branches&& branches) {
+  require_shape(h_what, h.rows(), h.cols(), -1, in_dim);
+  pad.check_rows(h_what, h.rows());
+  Output out;
+  branches(out);
+  require_shape(z_what, out.z.rows(), out.z.cols(), h.rows(), out_dim);
+  zero_padding(out.z, pad);
+  if constexpr (!std::is_same_v<decltype(out.quantizer), NoQuantizer>)
+    out.commit = static_cast<T>(out.quantizer.commit_loss);
+  if constexpr (!std::is_same_v<decltype(out.latent), NoLatentBranch>) out.kl = static_cast<T>(out.latent.kl);
+  if (ctx) ctx->pad = pad;
+  return out;
+}
+
+// Every representation's backward starts from dz with its padded rows zeroed (those z rows were constants).
+template <class T>
+Matrix<T> padded_rows_zeroed(std::string_view what, const Matrix<T>& dz, const Padding& pad, Index out_dim) {
+  require_shape(what, dz.rows(), dz.cols(), pad.rows(), out_dim);
+  Matrix<T> g = dz;
+  zero_padding(g, pad);
+  return g;
 }
 }  // namespace detail
 
@@ -188,12 +217,8 @@ class Hybrid {
   using LatentType = G;
   using CouplingType = C;
   using Config = HybridConfig<detail::config_t<Q>, detail::config_t<G>, detail::config_t<C>>;
-  using QuantizerStats = std::remove_cvref_t<decltype(std::declval<const Q&>().forward(
-      std::declval<const Matrix<T>&>(), std::declval<const Padding&>(), std::declval<Rng*>(),
-      std::declval<typename Q::Context*>()))>;
-  using LatentStats = std::remove_cvref_t<decltype(std::declval<const G&>().forward(
-      std::declval<const Matrix<T>&>(), std::declval<const Padding&>(), std::declval<Rng*>(),
-      std::declval<typename G::Context*>()))>;
+  using QuantizerStats = detail::branch_output_t<Q, T>;
+  using LatentStats = detail::branch_output_t<G, T>;
   using Output = RepresentationOutput<T, QuantizerStats, LatentStats>;
 
   struct Context {
@@ -221,26 +246,18 @@ class Hybrid {
 
   // h [B*n, d_model] -> z [B*n, out_dim]
   Output forward(const Matrix<T>& h, const Padding& pad, Rng* rng, Context* ctx = nullptr) const {
-    require_shape("Hybrid.forward h", h.rows(), h.cols(), -1, cfg_.d_model);
-    pad.check_rows("Hybrid.forward h", h.rows());
-    Output out;
-    const Matrix<T> z_e = token_head_.forward(h, ctx ? &ctx->token_head : nullptr);
-    out.quantizer = quantizer_.forward(z_e, pad, rng, ctx ? &ctx->quantizer : nullptr);
-    out.latent = latent_.forward(h, pad, rng, ctx ? &ctx->latent : nullptr);
-    out.z = coupling_.forward(out.quantizer.z_q, out.latent.z_c, ctx ? &ctx->coupling : nullptr);
-    require_shape("Hybrid.forward coupling output", out.z.rows(), out.z.cols(), h.rows(), cfg_.out_dim);
-    zero_padding(out.z, pad);  // the coupling's norms and biases would otherwise fill padded rows
-    out.commit = static_cast<T>(out.quantizer.commit_loss);
-    out.kl = static_cast<T>(out.latent.kl);
-    if (ctx) ctx->pad = pad;
-    return out;
+    return detail::forward_skeleton<Output>("Hybrid.forward h", "Hybrid.forward coupling output", h, cfg_.d_model,
+                                            cfg_.out_dim, pad, ctx, [&](Output& out) {
+      const Matrix<T> z_e = token_head_.forward(h, ctx ? &ctx->token_head : nullptr);
+      out.quantizer = quantizer_.forward(z_e, pad, rng, ctx ? &ctx->quantizer : nullptr);
+      out.latent = latent_.forward(h, pad, rng, ctx ? &ctx->latent : nullptr);
+      out.z = coupling_.forward(out.quantizer.z_q, out.latent.z_c, ctx ? &ctx->coupling : nullptr);
+    });
   }
 
   // dz [B*n, out_dim] -> dh [B*n, d_model]
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dz, const LossWeights& w = {}) {
-    require_shape("Hybrid.backward dz", dz.rows(), dz.cols(), ctx.pad.rows(), cfg_.out_dim);
-    Matrix<T> g = dz;
-    zero_padding(g, ctx.pad);  // padded z rows were set to 0: constants
+    const Matrix<T> g = detail::padded_rows_zeroed("Hybrid.backward dz", dz, ctx.pad, cfg_.out_dim);
     auto grads = coupling_.backward(ctx.coupling, g);
     const Matrix<T> dz_e = quantizer_.backward(ctx.quantizer, grads.dz_q, w.commit);
     Matrix<T> dh = token_head_.backward(ctx.token_head, dz_e);
@@ -299,9 +316,7 @@ class LatentOnly {
   using Scalar = T;
   using LatentType = G;
   using Config = LatentOnlyConfig<detail::config_t<G>>;
-  using LatentStats = std::remove_cvref_t<decltype(std::declval<const G&>().forward(
-      std::declval<const Matrix<T>&>(), std::declval<const Padding&>(), std::declval<Rng*>(),
-      std::declval<typename G::Context*>()))>;
+  using LatentStats = detail::branch_output_t<G, T>;
   using Output = RepresentationOutput<T, NoQuantizer, LatentStats>;
 
   struct Context {
@@ -316,23 +331,16 @@ class LatentOnly {
   }
 
   Output forward(const Matrix<T>& h, const Padding& pad, Rng* rng, Context* ctx = nullptr) const {
-    require_shape("LatentOnly.forward h", h.rows(), h.cols(), -1, cfg_.d_model);
-    pad.check_rows("LatentOnly.forward h", h.rows());
-    Output out;
-    out.latent = latent_.forward(h, pad, rng, ctx ? &ctx->latent : nullptr);
-    out.z = out.latent.z_c;
-    require_shape("LatentOnly.forward latent output", out.z.rows(), out.z.cols(), h.rows(), cfg_.latent_dim);
-    zero_padding(out.z, pad);
-    out.kl = static_cast<T>(out.latent.kl);
-    if (ctx) ctx->pad = pad;
-    return out;
+    return detail::forward_skeleton<Output>("LatentOnly.forward h", "LatentOnly.forward latent output", h,
+                                            cfg_.d_model, cfg_.latent_dim, pad, ctx, [&](Output& out) {
+      out.latent = latent_.forward(h, pad, rng, ctx ? &ctx->latent : nullptr);
+      out.z = out.latent.z_c;
+    });
   }
 
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dz, const LossWeights& w = {}) {
-    require_shape("LatentOnly.backward dz", dz.rows(), dz.cols(), ctx.pad.rows(), cfg_.latent_dim);
-    Matrix<T> g = dz;
-    zero_padding(g, ctx.pad);
-    return latent_.backward(ctx.latent, g, w.kl);
+    return latent_.backward(
+        ctx.latent, detail::padded_rows_zeroed("LatentOnly.backward dz", dz, ctx.pad, cfg_.latent_dim), w.kl);
   }
 
   // No codebook: nothing to update (kept so that all three rows of Table 3 train through the same loop).
@@ -378,9 +386,7 @@ class TokenOnly {
   using Scalar = T;
   using QuantizerType = Q;
   using Config = TokenOnlyConfig<detail::config_t<Q>>;
-  using QuantizerStats = std::remove_cvref_t<decltype(std::declval<const Q&>().forward(
-      std::declval<const Matrix<T>&>(), std::declval<const Padding&>(), std::declval<Rng*>(),
-      std::declval<typename Q::Context*>()))>;
+  using QuantizerStats = detail::branch_output_t<Q, T>;
   using Output = RepresentationOutput<T, QuantizerStats, NoLatentBranch>;
 
   struct Context {
@@ -396,23 +402,16 @@ class TokenOnly {
   }
 
   Output forward(const Matrix<T>& h, const Padding& pad, Rng* rng, Context* ctx = nullptr) const {
-    require_shape("TokenOnly.forward h", h.rows(), h.cols(), -1, cfg_.d_model);
-    pad.check_rows("TokenOnly.forward h", h.rows());
-    Output out;
-    const Matrix<T> z_e = token_head_.forward(h, ctx ? &ctx->token_head : nullptr);
-    out.quantizer = quantizer_.forward(z_e, pad, rng, ctx ? &ctx->quantizer : nullptr);
-    out.z = out.quantizer.z_q;
-    require_shape("TokenOnly.forward quantizer output", out.z.rows(), out.z.cols(), h.rows(), cfg_.token_dim);
-    zero_padding(out.z, pad);
-    out.commit = static_cast<T>(out.quantizer.commit_loss);
-    if (ctx) ctx->pad = pad;
-    return out;
+    return detail::forward_skeleton<Output>("TokenOnly.forward h", "TokenOnly.forward quantizer output", h,
+                                            cfg_.d_model, cfg_.token_dim, pad, ctx, [&](Output& out) {
+      const Matrix<T> z_e = token_head_.forward(h, ctx ? &ctx->token_head : nullptr);
+      out.quantizer = quantizer_.forward(z_e, pad, rng, ctx ? &ctx->quantizer : nullptr);
+      out.z = out.quantizer.z_q;
+    });
   }
 
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dz, const LossWeights& w = {}) {
-    require_shape("TokenOnly.backward dz", dz.rows(), dz.cols(), ctx.pad.rows(), cfg_.token_dim);
-    Matrix<T> g = dz;
-    zero_padding(g, ctx.pad);
+    const Matrix<T> g = detail::padded_rows_zeroed("TokenOnly.backward dz", dz, ctx.pad, cfg_.token_dim);
     return token_head_.backward(ctx.token_head, quantizer_.backward(ctx.quantizer, g, w.commit));
   }
 
@@ -461,3 +460,10 @@ typename TokenOnlyRepr<T>::Config table3_token_only_config(Index d_model = 256) 
 }
 
 }  // namespace fcm
+
+#undef FCM_REPR_CHECK_TYPES
+#undef FCM_REPR_CHECK_PARAMETERS
+#undef FCM_REPR_CHECK_QUANTIZER
+#undef FCM_REPR_CHECK_LATENT
+#undef FCM_REPR_CHECK_COUPLING
+#undef FCM_REPR_CHECK_SCALAR
