@@ -12,9 +12,10 @@
 // stage 3 starts and stored in the head (non-trainable), so that the flow works on unit-scale targets
 // whatever the representation's scale (MLD scales its latents for the same reason).
 //
-// Checkpoint directory (stage3/): model.safetensors (the head: "text.*", "flow.*", latent statistics),
-// optimizer.safetensors, vocabulary.json (the text encoder's words: needed to rebuild it before loading),
-// log.csv. Resume is bit-exact like stages 1-2: step s uses its own seeded Rng and batch.
+// The loop is train/trainer.hpp's TrainLoop, as for stages 1-2 (resume is bit-exact: step s uses its own
+// seeded Rng and batch). Checkpoint directory (stage3/): model.safetensors (the head: "text.*", "flow.*",
+// latent statistics; metadata also block, objective), optimizer.safetensors, vocabulary.json (the text
+// encoder's words: needed to rebuild it before loading), log.csv.
 #pragma once
 
 #include "fcm/core/error.hpp"
@@ -27,15 +28,11 @@
 #include "fcm/flow/solver.hpp"
 #include "fcm/flow/transformer.hpp"
 #include "fcm/io/checkpoint.hpp"
-#include "fcm/optim/adamw.hpp"
-#include "fcm/optim/clip.hpp"
-#include "fcm/optim/schedule.hpp"
 #include "fcm/train/autoencoder.hpp"
 #include "fcm/train/config.hpp"
 #include "fcm/train/flow_head.hpp"
 #include "fcm/train/trainer.hpp"
 
-#include <chrono>
 #include <cmath>
 #include <cstdint>
 #include <filesystem>
@@ -105,7 +102,7 @@ struct FlowStepRecord {
 
 inline const char* flow_csv_header() { return "step,loss,heldout_loss,lr,grad_norm,frames_per_s"; }
 
-inline std::string flow_csv_row(const FlowStepRecord& r) {
+inline std::string csv_row(const FlowStepRecord& r) {
   std::ostringstream o;
   o << std::setprecision(9) << r.step << ',' << r.loss << ',';
   if (!std::isnan(r.heldout)) o << r.heldout;
@@ -114,7 +111,11 @@ inline std::string flow_csv_row(const FlowStepRecord& r) {
 }
 
 template <class Block, class Source>
-class FlowTrainer {
+class FlowTrainer : public TrainLoop<FlowTrainer<Block, Source>, typename FlowHead<Block>::T, Source, FlowStepRecord> {
+  using Loop = TrainLoop<FlowTrainer, typename FlowHead<Block>::T, Source, FlowStepRecord>;
+  friend Loop;
+  using Loop::cfg_;
+
  public:
   using Head = FlowHead<Block>;
   using T = typename Head::T;
@@ -124,71 +125,20 @@ class FlowTrainer {
   // statistics must be set already (latent_statistics, or a loaded checkpoint).
   FlowTrainer(const TrainConfig& cfg, LatentEncoder<T> encode, Head& head, const data::Batcher<Source>& train,
               const data::Batcher<Source>* heldout = nullptr)
-      : cfg_(cfg),
+      : Loop(cfg, cfg.flow.optim, 3, train, "FlowTrainer"),
         encode_(std::move(encode)),
         head_(head),
-        train_(train),
         heldout_(heldout),
-        fm_(flow_matching_config(cfg.flow)),
-        schedule_(WarmupCosineConfig{cfg.flow.optim.lr, cfg.flow.optim.min_lr, cfg.flow.optim.warmup_steps,
-                                     cfg.flow.optim.steps}),
-        adamw_(AdamWConfig{cfg.flow.optim.lr, cfg.flow.optim.beta1, cfg.flow.optim.beta2, cfg.flow.optim.eps,
-                           cfg.flow.optim.weight_decay}) {
-    validate(cfg_);
+        fm_(flow_matching_config(cfg.flow)) {
     if (head.latent_dim() != cfg.model.z_dim())
       throw ShapeError("FlowTrainer: the head's latent_dim " + std::to_string(head.latent_dim()) +
                        " differs from the representation's z_dim " + std::to_string(cfg.model.z_dim()));
   }
 
-  std::int64_t step() const { return step_; }
-  const AdamW<T>& optimizer() const { return adamw_; }
-
-  void set_log(std::ostream* csv) {
-    csv_ = csv;
-    if (csv_ && csv_->tellp() == std::streampos(0)) *csv_ << flow_csv_header() << '\n';
-  }
-  void set_progress(std::ostream* progress) { progress_ = progress; }
-
   // The flow targets of a batch: normalised latents and their padding.
   std::pair<Matrix<T>, Padding> targets(const data::Batch& b) const {
     const Padding lat = vae_latent_padding(b.padding);
     return {head_.normalize_latent(encode_(b.motion.template cast<T>(), b.padding), lat), lat};
-  }
-
-  FlowStepRecord train_step() {
-    const auto t0 = std::chrono::steady_clock::now();
-    const std::int64_t s = step_;
-    const auto [epoch, k, indices] = plan_.locate(s);
-    const data::Batch batch = train_.make(indices, epoch, k);
-    Rng rng(data::seed_of(cfg_.seed, 0x666c6f77ULL, static_cast<std::uint64_t>(s)));
-    const auto [z1, lat] = targets(batch);
-
-    zero_grad<T>(head_);
-    typename text::WordTextEncoder<T>::Context tctx;
-    const text::TextFeatures<T> txt = head_.text_encoder().forward(batch.captions, &rng, &tctx);
-    const TrainingPair<T> pair = fm_.training_pair(z1, lat, txt.features, txt.pad, rng);
-    typename Head::Network::Context nctx;
-    const Matrix<T> v = head_.network().forward(pair.input, lat, pair.t, pair.text, txt.pad, &rng, &nctx);
-    const Loss<T> l = fm_.loss(v, pair, lat);
-    auto g = head_.network().backward(nctx, l.grad);
-    for (Index b = 0; b < txt.pad.batch; ++b)  // a zeroed (unconditional) sample's text was a constant
-      if (pair.dropped[static_cast<size_t>(b)]) g.dtext.middleRows(b * txt.pad.time, txt.pad.time).setZero();
-    head_.text_encoder().backward(tctx, g.dtext);
-
-    FlowStepRecord rec;
-    rec.loss = static_cast<double>(l.value);
-    rec.grad_norm = cfg_.flow.optim.clip > 0 ? clip_grad_norm<T>(head_, cfg_.flow.optim.clip) : grad_norm<T>(head_);
-    rec.lr = schedule_(s);
-    adamw_.set_lr(rec.lr);
-    adamw_.step(head_);
-    step_ = s + 1;
-    rec.step = step_;
-    const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    rec.frames_per_s = secs > 0 ? static_cast<double>(batch.padding.valid_rows()) / secs : 0.0;
-    if (heldout_ && cfg_.flow.eval_every > 0 && (step_ % cfg_.flow.eval_every == 0 || step_ == cfg_.flow.optim.steps))
-      rec.heldout = heldout_loss();
-    report(rec);
-    return rec;
   }
 
   // The conditional flow loss (no condition dropout, no dropout) on the first eval_batches batches of the
@@ -217,75 +167,57 @@ class FlowTrainer {
     return total / static_cast<double>(rows);
   }
 
-  void run(std::int64_t until = -1, const std::filesystem::path& dir = {}) {
-    if (until < 0) until = cfg_.flow.optim.steps;
-    run_start_ = std::chrono::steady_clock::now();
-    run_first_ = step_;
-    while (step_ < until) {
-      train_step();
-      if (!dir.empty() && cfg_.log.checkpoint_every > 0 && step_ % cfg_.log.checkpoint_every == 0) save(dir);
-    }
-    if (!dir.empty()) save(dir);
-  }
-
-  // model.safetensors + optimizer.safetensors + vocabulary.json (the vocabulary first: it never changes).
-  void save(const std::filesystem::path& dir) {
-    std::filesystem::create_directories(dir);
-    head_.text_encoder().vocabulary().save(dir / "vocabulary.json");
-    const std::map<std::string, std::string> meta{{"step", std::to_string(step_)}, {"stage", "3"},
-                                                  {"format", "fcm-train-1"},
-                                                  {"block", to_string(cfg_.flow.block)},
-                                                  {"objective", "flow_matching"}};
-    detail::save_adamw<T>(dir / "optimizer.safetensors", adamw_, meta);
-    ModuleSaveOptions mo;
-    mo.dtype = std::is_same_v<T, double> ? DType::F64 : DType::F32;
-    mo.metadata = meta;
-    save_module<T>(dir / "model.safetensors", head_, mo);
-  }
-
-  void load(const std::filesystem::path& dir) {
-    const std::filesystem::path mp = dir / "model.safetensors", op = dir / "optimizer.safetensors";
-    detail::LoadedAdamW<T> opt = detail::load_adamw<T>(op, 3);
-    const std::int64_t mstep = detail::meta_int(load_module<T>(mp, head_), "step", mp);
-    if (mstep != opt.step)
-      throw FormatError("checkpoint '" + dir.string() + "': model.safetensors is at step " + std::to_string(mstep) +
-                        " but optimizer.safetensors at step " + std::to_string(opt.step) + " (an interrupted save?)");
-    adamw_.state() = std::move(opt.state);
-    adamw_.set_steps(opt.steps);
-    step_ = mstep;
-  }
-
  private:
-  void report(const FlowStepRecord& r) {
-    const bool due = r.step % cfg_.log.every == 0 || r.step == cfg_.flow.optim.steps || !std::isnan(r.heldout);
-    if (!due) return;
-    if (csv_) *csv_ << flow_csv_row(r) << std::endl;
-    if (progress_) {
-      const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - run_start_).count();
-      const double done = static_cast<double>(r.step - run_first_);
-      const double eta = done > 0 ? el / done * static_cast<double>(cfg_.flow.optim.steps - r.step) : 0.0;
-      *progress_ << "stage 3 step " << r.step << "/" << cfg_.flow.optim.steps << "  flow loss " << std::setprecision(4)
-                 << r.loss;
-      if (!std::isnan(r.heldout)) *progress_ << "  held-out " << r.heldout;
-      *progress_ << "  lr " << r.lr << "  " << std::setprecision(0) << std::fixed << r.frames_per_s
-                 << " frames/s  ETA " << eta << " s" << std::defaultfloat << std::endl;
-    }
+  Head& trained() { return head_; }
+  Head& saved() { return head_; }
+  std::uint64_t step_seed(std::int64_t s) const {
+    return data::seed_of(cfg_.seed, 0x666c6f77ULL, static_cast<std::uint64_t>(s));
   }
 
-  TrainConfig cfg_;
+  FlowStepRecord forward_backward(const data::Batch& batch, Rng& rng, std::int64_t) {
+    const auto [z1, lat] = targets(batch);
+    typename text::WordTextEncoder<T>::Context tctx;
+    const text::TextFeatures<T> txt = head_.text_encoder().forward(batch.captions, &rng, &tctx);
+    const TrainingPair<T> pair = fm_.training_pair(z1, lat, txt.features, txt.pad, rng);
+    typename Head::Network::Context nctx;
+    const Matrix<T> v = head_.network().forward(pair.input, lat, pair.t, pair.text, txt.pad, &rng, &nctx);
+    const Loss<T> l = fm_.loss(v, pair, lat);
+    auto g = head_.network().backward(nctx, l.grad);
+    for (Index b = 0; b < txt.pad.batch; ++b)  // a zeroed (unconditional) sample's text was a constant
+      if (pair.dropped[static_cast<size_t>(b)]) g.dtext.middleRows(b * txt.pad.time, txt.pad.time).setZero();
+    head_.text_encoder().backward(tctx, g.dtext);
+    FlowStepRecord rec;
+    rec.loss = static_cast<double>(l.value);
+    return rec;
+  }
+
+  // The held-out loss every eval_every steps and at the last; a record that has it is always reported.
+  bool evaluate(FlowStepRecord& rec) const {
+    const auto& f = cfg_.flow;
+    if (heldout_ && f.eval_every > 0 && (rec.step % f.eval_every == 0 || rec.step == f.optim.steps))
+      rec.heldout = heldout_loss();
+    return !std::isnan(rec.heldout);
+  }
+
+  static const char* csv_header() { return flow_csv_header(); }
+  static void describe(std::ostream& os, const FlowStepRecord& r) {
+    os << "flow loss " << r.loss;
+    if (!std::isnan(r.heldout)) os << "  held-out " << r.heldout;
+  }
+
+  void add_metadata(std::map<std::string, std::string>& meta) const {
+    meta["block"] = to_string(cfg_.flow.block);
+    meta["objective"] = "flow_matching";
+  }
+  // The vocabulary never changes, so it needs no step check.
+  void save_own_files(const std::filesystem::path& dir, const ModuleSaveOptions&) {
+    head_.text_encoder().vocabulary().save(dir / "vocabulary.json");
+  }
+
   LatentEncoder<T> encode_;
   Head& head_;
-  const data::Batcher<Source>& train_;
   const data::Batcher<Source>* heldout_;
   FlowMatching<Euler<T>> fm_;
-  WarmupCosineSchedule schedule_;
-  AdamW<T> adamw_;
-  std::int64_t step_ = 0;
-  detail::EpochPlan<Source> plan_{train_, "FlowTrainer"};
-  std::ostream* csv_ = nullptr;
-  std::ostream* progress_ = nullptr;
-  std::chrono::steady_clock::time_point run_start_ = std::chrono::steady_clock::now();
-  std::int64_t run_first_ = 0;
 };
 
 }  // namespace fcm::train

@@ -1,21 +1,25 @@
-// The training loop of representation stages 1 and 2: batches from a data::Batcher, Autoencoder::
-// forward_backward, global-norm clip, warmup-cosine AdamW, the EMA codebook step, a CSV log, progress with
-// ETA, and checkpoints that resume bit-exactly.
+// The one training loop (TrainLoop) and its stages 1 and 2 (Trainer); stage 3 (FlowTrainer) is in
+// train/flow_stage.hpp. The loop: the step's batch and Rng, zeroed gradients, the global-norm clip,
+// warmup-cosine AdamW, a CSV log, progress lines with ETA, and checkpoints that resume bit-exactly. Trainer:
+// Autoencoder::forward_backward, then the EMA codebook step and, with distillation, the teacher's EMA step.
 //
 // Determinism: optimiser step s uses batch (epoch, k) = divmod(s, batches per epoch) of the Batcher's seeded
-// plan (rebuilt alone from its own stream) and a fresh Rng seeded by seed_of(seed, stage, s) for dropout,
-// reparameterisation and dead-code resets. So the whole run is a function of (config, data, step) and a
-// resumed run needs only the parameters, the AdamW state and the step: no RNG stream has to be saved.
+// plan (rebuilt alone from its own stream) and a fresh Rng seeded from (seed, stage, s) for dropout,
+// reparameterisation, dead-code resets and flow noise. So the whole run is a function of (config, data, step)
+// and a resumed run needs only the parameters, the AdamW state and the step: no RNG stream has to be saved.
 // (fcm::Rng's Box-Muller spare is private, so its full state could not be serialised anyway.)
 //
-// Checkpoint directory layout (each file written atomically; the step is recorded in both and checked to
-// agree on load, so a crash between the two writes is detected rather than resumed from a mixed state):
-//   model.safetensors      every parameter (incl. the codebook's EMA state), F32; metadata step, stage
-//   optimizer.safetensors  "adamw.<param>.exp_avg" / ".exp_avg_sq" [rows, cols]; metadata step, stage,
+// Checkpoint directory, each file written atomically, in this order:
+//   optimizer.safetensors  "adamw.<param>.exp_avg" / ".exp_avg_sq" [rows, cols]; metadata = the model's plus
 //                          adamw.steps and "adamw.<param>.step" per parameter (the student projection head's
 //                          parameters are "distill.student_head.*")
-//   distill.safetensors    stage 1 with distillation only: the Distiller (teacher encoder and mu head, both
-//                          projection heads, the centre); metadata step, stage. Not needed for inference.
+//   the stage's own files  Trainer: distill.safetensors, stage 1 with distillation only: the Distiller
+//                          (teacher encoder and mu head, both projection heads, the centre), not needed for
+//                          inference; FlowTrainer: vocabulary.json
+//   model.safetensors      the stage's module in its exact dtype (Trainer: every parameter, incl. the
+//                          codebook's EMA state); metadata step, stage, format "fcm-train-1", the stage's own
+// The step is recorded in every safetensors file and checked to agree on load, so a crash between two writes
+// is detected rather than resumed from a mixed state.
 #pragma once
 
 #include "fcm/core/error.hpp"
@@ -23,7 +27,6 @@
 #include "fcm/core/rng.hpp"
 #include "fcm/data/hash.hpp"
 #include "fcm/data/humanml3d.hpp"
-#include "fcm/io/atomic_file.hpp"
 #include "fcm/io/checkpoint.hpp"
 #include "fcm/motion/bvh_map.hpp"
 #include "fcm/motion/features.hpp"
@@ -31,52 +34,22 @@
 #include "fcm/optim/clip.hpp"
 #include "fcm/optim/schedule.hpp"
 #include "fcm/train/autoencoder.hpp"
+#include "fcm/train/config.hpp"
 
 #include <chrono>
 #include <cstdint>
 #include <filesystem>
-#include <fstream>
 #include <iomanip>
+#include <map>
 #include <memory>
 #include <ostream>
 #include <sstream>
 #include <string>
 #include <tuple>
+#include <type_traits>
 #include <vector>
 
 namespace fcm::train {
-
-struct StepRecord {
-  std::int64_t step = 0;  // 1-based: the number of optimiser steps taken after this one
-  StepLosses losses;
-  double lr = 0, grad_norm = 0, frames_per_s = 0;
-};
-
-inline const char* csv_header() {
-  return "step,loss,rec,fk,vel,acc,jerk,global,commit,kl,dis,dis_weight,usage,perplexity,lr,grad_norm,frames_per_s";
-}
-
-inline std::string csv_row(const StepRecord& r) {
-  std::ostringstream o;
-  o << std::setprecision(9) << r.step << ',' << r.losses.total << ',' << r.losses.rec << ',' << r.losses.fk << ','
-    << r.losses.vel << ',' << r.losses.acc << ',' << r.losses.jerk << ',' << r.losses.global << ','
-    << r.losses.commit << ',' << r.losses.kl << ',' << r.losses.dis << ',' << r.losses.dis_weight << ','
-    << r.losses.usage << ',' << r.losses.perplexity << ',' << r.lr
-    << ',' << r.grad_norm << ',' << r.frames_per_s;
-  return o.str();
-}
-
-// A Bandai-Namco BVH -> HumanML3D features [T - 1, 263] (not normalised): the bandai import preset at 20 fps,
-// HumanML3D's processing with the clip's own first pose as the uniform skeleton (as `flowcomotion convert
-// --to features` does by default; the corpus has no shared reference skeleton file).
-inline Matrix<float> bandai_clip_features(const std::filesystem::path& bvh) {
-  const motion::ImportedMotion m = motion::read_bvh_smpl22(bvh, motion::bandai_joint_map());
-  if (m.joints.rows() < 2) throw FormatError(bvh.string() + ": needs at least 2 frames for features");
-  Matrix<double> target(motion::kNumJoints, 3);
-  for (int j = 0; j < motion::kNumJoints; ++j) target.row(j) = m.joints.row(0).segment(3 * j, 3);
-  return motion::joints_to_features(m.joints, target).cast<float>();
-}
-
 namespace detail {
 
 inline std::int64_t meta_int(const std::map<std::string, std::string>& m, const std::string& key,
@@ -94,8 +67,23 @@ inline std::int64_t meta_int(const std::map<std::string, std::string>& m, const 
   }
 }
 
+// The check that makes an interrupted save visible: `file` of checkpoint `dir` must be at the optimiser's step.
+inline void require_same_step(const std::filesystem::path& dir, const std::string& file, std::int64_t step,
+                              std::int64_t optimizer_step) {
+  if (step != optimizer_step)
+    throw FormatError("checkpoint '" + dir.string() + "': " + file + " is at step " + std::to_string(step) +
+                      " but optimizer.safetensors at step " + std::to_string(optimizer_step) +
+                      " (an interrupted save?)");
+}
+
+// Exact dtype (F64 for double) so that a resume is bit-exact.
+template <class T>
+constexpr DType exact_dtype() {
+  return std::is_same_v<T, double> ? DType::F64 : DType::F32;
+}
+
 // optimizer.safetensors: "adamw.<param>.exp_avg" / ".exp_avg_sq", metadata = meta + adamw.steps and the
-// per-parameter step counts. Exact dtype (F64 for double) so that a resume is bit-exact.
+// per-parameter step counts.
 template <class T>
 void save_adamw(const std::filesystem::path& file, const AdamW<T>& adamw, std::map<std::string, std::string> meta) {
   std::map<std::string, Matrix<T>> tensors;
@@ -105,7 +93,7 @@ void save_adamw(const std::filesystem::path& file, const AdamW<T>& adamw, std::m
     tensors["adamw." + name + ".exp_avg_sq"] = st.exp_avg_sq;
     meta["adamw." + name + ".step"] = std::to_string(st.step);
   }
-  save_tensors<T>(file, tensors, meta, std::is_same_v<T, double> ? DType::F64 : DType::F32);
+  save_tensors<T>(file, tensors, meta, exact_dtype<T>());
 }
 
 template <class T>
@@ -141,7 +129,7 @@ LoadedAdamW<T> load_adamw(const std::filesystem::path& file, int stage) {
 }
 
 // Step s -> (epoch, batch index) = divmod(s, batches per epoch) of a Batcher's seeded plan, keeping the
-// current epoch's plan; shared by the trainers of all stages so resume sees the same batches.
+// current epoch's plan.
 template <class Source>
 class EpochPlan {
  public:
@@ -175,6 +163,172 @@ class EpochPlan {
 
 }  // namespace detail
 
+// The loop, with what a stage does left to the stage S (class S : public TrainLoop<S, T, Source, Record>,
+// befriending it). S provides
+//   trained()                        the modules one optimiser step updates (visit_parameters)
+//   saved()                          the module of model.safetensors
+//   step_seed(s)                     the seed of step s's Rng
+//   forward_backward(batch, rng, s)  -> Record with the losses; accumulates the gradients of trained()
+//   describe(os, record)             the stage's part of a progress line ("loss ...")
+//   static csv_header()              and csv_row(record) found by argument-dependent lookup
+// and may hide the no-op hooks below. Record has step, lr, grad_norm and frames_per_s, which the loop fills.
+template <class S, class T, class Source, class Record>
+class TrainLoop {
+ public:
+  std::int64_t step() const { return step_; }
+  const AdamW<T>& optimizer() const { return adamw_; }
+
+  // Optional outputs: a CSV log (header written when the stream is at position 0) and progress lines.
+  void set_log(std::ostream* csv) {
+    csv_ = csv;
+    if (csv_ && csv_->tellp() == std::streampos(0)) *csv_ << S::csv_header() << '\n';
+  }
+  void set_progress(std::ostream* progress) { progress_ = progress; }
+
+  // One optimiser step.
+  Record train_step() {
+    const auto t0 = std::chrono::steady_clock::now();
+    const std::int64_t s = step_;
+    const auto [epoch, k, indices] = plan_.locate(s);
+    const data::Batch batch = batcher_.make(indices, epoch, k);
+    Rng rng(self().step_seed(s));
+    auto&& trained = self().trained();
+    zero_grad<T>(trained);
+    Record rec = self().forward_backward(batch, rng, s);
+    rec.grad_norm = optim_.clip > 0 ? clip_grad_norm<T>(trained, optim_.clip) : grad_norm<T>(trained);
+    rec.lr = schedule_(s);
+    adamw_.set_lr(rec.lr);
+    adamw_.step(trained);
+    self().after_update(rng, s);
+    step_ = s + 1;
+    rec.step = step_;
+    const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    rec.frames_per_s = secs > 0 ? static_cast<double>(batch.padding.valid_rows()) / secs : 0.0;
+    if (self().evaluate(rec) || rec.step % cfg_.log.every == 0 || rec.step == optim_.steps) report(rec);
+    return rec;
+  }
+
+  // Steps until step() == until (the stage's optim.steps when until < 0), checkpointing into dir every
+  // log.checkpoint_every steps and at the end (dir empty: no checkpoints).
+  void run(std::int64_t until = -1, const std::filesystem::path& dir = {}) {
+    if (until < 0) until = optim_.steps;
+    run_start_ = std::chrono::steady_clock::now();
+    run_first_ = step_;
+    while (step_ < until) {
+      train_step();
+      if (!dir.empty() && cfg_.log.checkpoint_every > 0 && step_ % cfg_.log.checkpoint_every == 0) save(dir);
+    }
+    if (!dir.empty()) save(dir);
+  }
+
+  void save(const std::filesystem::path& dir) {
+    std::filesystem::create_directories(dir);
+    ModuleSaveOptions mo;
+    mo.dtype = detail::exact_dtype<T>();
+    mo.metadata = {{"step", std::to_string(step_)}, {"stage", std::to_string(stage_)}, {"format", "fcm-train-1"}};
+    self().add_metadata(mo.metadata);
+    detail::save_adamw<T>(dir / "optimizer.safetensors", adamw_, mo.metadata);
+    self().save_own_files(dir, mo);
+    save_module<T>(dir / "model.safetensors", self().saved(), mo);
+  }
+
+  // Restores parameters, AdamW state and the step from dir (written by save() of the same stage).
+  // Parameters last: load_module is all-or-nothing, so on a refused checkpoint the model is unchanged.
+  void load(const std::filesystem::path& dir) {
+    detail::LoadedAdamW<T> opt = detail::load_adamw<T>(dir / "optimizer.safetensors", stage_);
+    self().load_own_files(dir, opt.step);
+    const std::filesystem::path mp = dir / "model.safetensors";
+    const std::int64_t mstep = detail::meta_int(load_module<T>(mp, self().saved()), "step", mp);
+    detail::require_same_step(dir, "model.safetensors", mstep, opt.step);
+    adamw_.state() = std::move(opt.state);
+    adamw_.set_steps(opt.steps);
+    step_ = mstep;
+  }
+
+ protected:
+  // optim: the stage's section of cfg (cfg.optim or cfg.flow.optim); batcher must outlive the loop.
+  TrainLoop(const TrainConfig& cfg, const OptimConfig& optim, int stage, const data::Batcher<Source>& batcher,
+            std::string who)
+      : cfg_(cfg),
+        optim_(optim),
+        stage_(stage),
+        batcher_(batcher),
+        schedule_(WarmupCosineConfig{optim.lr, optim.min_lr, optim.warmup_steps, optim.steps}),
+        adamw_(AdamWConfig{optim.lr, optim.beta1, optim.beta2, optim.eps, optim.weight_decay}),
+        plan_(batcher, std::move(who)) {
+    validate(cfg_);
+  }
+
+  // The hooks a stage may hide: after the optimiser step (timed with the step); after the step (untimed,
+  // true: a value was added to the record, which is then reported); checkpoint metadata and own files.
+  void after_update(Rng&, std::int64_t) {}
+  bool evaluate(Record&) { return false; }
+  void add_metadata(std::map<std::string, std::string>&) const {}
+  void save_own_files(const std::filesystem::path&, const ModuleSaveOptions&) {}
+  void load_own_files(const std::filesystem::path&, std::int64_t) {}
+
+  TrainConfig cfg_;
+  OptimConfig optim_;
+  int stage_;
+
+ private:
+  S& self() { return static_cast<S&>(*this); }
+
+  void report(const Record& r) {
+    if (csv_) *csv_ << csv_row(r) << std::endl;
+    if (!progress_) return;
+    const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - run_start_).count();
+    const double done = static_cast<double>(r.step - run_first_);
+    const double eta = done > 0 ? el / done * static_cast<double>(optim_.steps - r.step) : 0.0;
+    *progress_ << "stage " << stage_ << " step " << r.step << "/" << optim_.steps << "  " << std::setprecision(4);
+    self().describe(*progress_, r);
+    *progress_ << "  lr " << r.lr << "  " << std::setprecision(0) << std::fixed << r.frames_per_s
+               << " frames/s  ETA " << eta << " s" << std::defaultfloat << std::endl;
+  }
+
+  const data::Batcher<Source>& batcher_;
+  WarmupCosineSchedule schedule_;
+  AdamW<T> adamw_;
+  std::int64_t step_ = 0;
+  detail::EpochPlan<Source> plan_;
+  std::ostream* csv_ = nullptr;
+  std::ostream* progress_ = nullptr;
+  std::chrono::steady_clock::time_point run_start_ = std::chrono::steady_clock::now();
+  std::int64_t run_first_ = 0;
+};
+
+
+struct StepRecord {
+  std::int64_t step = 0;  // 1-based: the number of optimiser steps taken after this one
+  StepLosses losses;
+  double lr = 0, grad_norm = 0, frames_per_s = 0;
+};
+
+inline const char* csv_header() {
+  return "step,loss,rec,fk,vel,acc,jerk,global,commit,kl,dis,dis_weight,usage,perplexity,lr,grad_norm,frames_per_s";
+}
+
+inline std::string csv_row(const StepRecord& r) {
+  std::ostringstream o;
+  o << std::setprecision(9) << r.step << ',' << r.losses.total << ',' << r.losses.rec << ',' << r.losses.fk << ','
+    << r.losses.vel << ',' << r.losses.acc << ',' << r.losses.jerk << ',' << r.losses.global << ','
+    << r.losses.commit << ',' << r.losses.kl << ',' << r.losses.dis << ',' << r.losses.dis_weight << ','
+    << r.losses.usage << ',' << r.losses.perplexity << ',' << r.lr
+    << ',' << r.grad_norm << ',' << r.frames_per_s;
+  return o.str();
+}
+
+// A Bandai-Namco BVH -> HumanML3D features [T - 1, 263] (not normalised): the bandai import preset at 20 fps,
+// HumanML3D's processing with the clip's own first pose as the uniform skeleton (as `flowcomotion convert
+// --to features` does by default; the corpus has no shared reference skeleton file).
+inline Matrix<float> bandai_clip_features(const std::filesystem::path& bvh) {
+  const motion::ImportedMotion m = motion::read_bvh_smpl22(bvh, motion::bandai_joint_map());
+  if (m.joints.rows() < 2) throw FormatError(bvh.string() + ": needs at least 2 frames for features");
+  Matrix<double> target(motion::kNumJoints, 3);
+  for (int j = 0; j < motion::kNumJoints; ++j) target.row(j) = m.joints.row(0).segment(3 * j, 3);
+  return motion::joints_to_features(m.joints, target).cast<float>();
+}
+
 // The parameters one optimiser step updates: the autoencoder's, and the distiller's under "distill." (its
 // teacher is frozen, so only the student head trains).
 template <class Model, class D>
@@ -189,7 +343,12 @@ struct TrainedModules {
 };
 
 template <class R, class Source>
-class Trainer {
+class Trainer : public TrainLoop<Trainer<R, Source>, typename R::Scalar, Source, StepRecord> {
+  using Loop = TrainLoop<Trainer, typename R::Scalar, Source, StepRecord>;
+  friend Loop;
+  using Loop::cfg_;
+  using Loop::stage_;
+
  public:
   using T = typename R::Scalar;
   using Model = Autoencoder<R>;
@@ -198,14 +357,7 @@ class Trainer {
   // source and normaliser) and the loss must outlive the trainer.
   Trainer(const TrainConfig& cfg, int stage, Model& model, const data::Batcher<Source>& batcher,
           const KinematicLoss<T>& loss)
-      : cfg_(cfg),
-        stage_(stage),
-        model_(model),
-        batcher_(batcher),
-        loss_(loss),
-        schedule_(WarmupCosineConfig{cfg.optim.lr, cfg.optim.min_lr, cfg.optim.warmup_steps, cfg.optim.steps}),
-        adamw_(AdamWConfig{cfg.optim.lr, cfg.optim.beta1, cfg.optim.beta2, cfg.optim.eps, cfg.optim.weight_decay}) {
-    validate(cfg_);
+      : Loop(cfg, cfg.optim, stage, batcher, "Trainer"), model_(model), loss_(loss) {
     model_.set_stage(stage);
     if constexpr (HasLatentBranch<R>) {
       if (stage == 1 && cfg_.loss.distill > 0) {
@@ -221,132 +373,55 @@ class Trainer {
   // The stage-1 distillation state (nullptr: none for this representation, stage or config).
   Distiller<T>* distiller() { return distill_.get(); }
 
-  std::int64_t step() const { return step_; }
-  const AdamW<T>& optimizer() const { return adamw_; }
-
-  // Optional outputs: a CSV log (header written when the stream is at position 0) and progress lines.
-  void set_log(std::ostream* csv) {
-    csv_ = csv;
-    if (csv_ && csv_->tellp() == std::streampos(0)) *csv_ << csv_header() << '\n';
+ private:
+  TrainedModules<Model, Distiller<T>> trained() { return {model_, distill_.get()}; }
+  Model& saved() { return model_; }
+  std::uint64_t step_seed(std::int64_t s) const {
+    return data::seed_of(cfg_.seed, 0x73746570ULL, static_cast<std::uint64_t>(stage_), static_cast<std::uint64_t>(s));
   }
-  void set_progress(std::ostream* progress) { progress_ = progress; }
 
-  // One optimiser step.
-  StepRecord train_step() {
-    const auto t0 = std::chrono::steady_clock::now();
-    const std::int64_t s = step_;
-    const auto [epoch, k, indices] = plan_.locate(s);
-    const data::Batch batch = batcher_.make(indices, epoch, k);
-    Rng rng(data::seed_of(cfg_.seed, 0x73746570ULL, static_cast<std::uint64_t>(stage_), static_cast<std::uint64_t>(s)));
+  StepRecord forward_backward(const data::Batch& batch, Rng& rng, std::int64_t s) {
     const Matrix<T> x = batch.motion.template cast<T>();
-
-    TrainedModules<Model, Distiller<T>> trained{model_, distill_.get()};
-    zero_grad<T>(trained);
-    typename Model::Context ctx;
+    ctx_ = {};
     StepRecord rec;
-    rec.losses = model_.forward_backward(x, batch.padding, loss_, cfg_.loss, &rng, ctx, distill_.get(), s);
-    rec.grad_norm = cfg_.optim.clip > 0 ? clip_grad_norm<T>(trained, cfg_.optim.clip) : grad_norm<T>(trained);
-    rec.lr = schedule_(s);
-    adamw_.set_lr(rec.lr);
-    adamw_.step(trained);
-    model_.update_codebook(ctx, rng);
-    if constexpr (HasLatentBranch<R>) {
-      if (distill_) distill_->update_teacher(model_.encoder(), model_.representation().latent().mu_head(), s);
-    }
-    step_ = s + 1;
-    rec.step = step_;
-    const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    rec.frames_per_s = secs > 0 ? static_cast<double>(rec.losses.frames) / secs : 0.0;
-    report(rec, secs);
+    rec.losses = model_.forward_backward(x, batch.padding, loss_, cfg_.loss, &rng, ctx_, distill_.get(), s);
     return rec;
   }
 
-  // Steps until step() == until (at most cfg.optim.steps when until < 0), checkpointing into dir every
-  // log.checkpoint_every steps and at the end (dir empty: no checkpoints).
-  void run(std::int64_t until = -1, const std::filesystem::path& dir = {}) {
-    if (until < 0) until = cfg_.optim.steps;
-    run_start_ = std::chrono::steady_clock::now();
-    run_first_ = step_;
-    while (step_ < until) {
-      train_step();
-      if (!dir.empty() && cfg_.log.checkpoint_every > 0 && step_ % cfg_.log.checkpoint_every == 0) save(dir);
+  void after_update(Rng& rng, std::int64_t s) {
+    model_.update_codebook(ctx_, rng);
+    if constexpr (HasLatentBranch<R>) {
+      if (distill_) distill_->update_teacher(model_.encoder(), model_.representation().latent().mu_head(), s);
     }
-    if (!dir.empty()) save(dir);
   }
 
-  void save(const std::filesystem::path& dir) {
-    std::filesystem::create_directories(dir);
-    std::map<std::string, std::string> meta{{"step", std::to_string(step_)}, {"stage", std::to_string(stage_)},
-                                            {"format", "fcm-train-1"}};
-    detail::save_adamw<T>(dir / "optimizer.safetensors", adamw_, meta);
-    ModuleSaveOptions mo;
-    mo.dtype = std::is_same_v<T, double> ? DType::F64 : DType::F32;  // exact: resume is bit-exact
-    mo.metadata = meta;
+  static const char* csv_header() { return train::csv_header(); }
+  static void describe(std::ostream& os, const StepRecord& r) {
+    os << "loss " << r.losses.total << " (rec " << r.losses.rec << ", fk " << r.losses.fk
+       << (r.losses.dis_weight > 0 ? ", dis " + std::to_string(r.losses.dis) : std::string()) << ")";
+  }
+
+  void save_own_files(const std::filesystem::path& dir, const ModuleSaveOptions& mo) {
     if (distill_) save_module<T>(dir / "distill.safetensors", *distill_, mo);
-    save_module<T>(dir / "model.safetensors", model_, mo);
   }
 
-  // Restores parameters, AdamW state and the step from dir (written by save() of the same stage).
-  void load(const std::filesystem::path& dir) {
-    const std::filesystem::path mp = dir / "model.safetensors", op = dir / "optimizer.safetensors";
-    detail::LoadedAdamW<T> opt = detail::load_adamw<T>(op, stage_);
-    const std::int64_t ostep = opt.step;
-    // Parameters last: load_module is all-or-nothing, so on error the model is unchanged.
-    if (distill_) {
-      const std::filesystem::path dp = dir / "distill.safetensors";
-      if (!std::filesystem::exists(dp))
-        throw FormatError("checkpoint '" + dir.string() + "': distill.safetensors is missing (the config distills; "
-                          "was the checkpoint written with loss.distill = 0?)");
-      // Into a scratch copy first, so that a failure below leaves this trainer as it was.
-      Distiller<T> scratch = *distill_;
-      const std::int64_t dstep = detail::meta_int(load_module<T>(dp, scratch), "step", dp);
-      if (dstep != ostep)
-        throw FormatError("checkpoint '" + dir.string() + "': distill.safetensors is at step " + std::to_string(dstep) +
-                          " but optimizer.safetensors at step " + std::to_string(ostep) + " (an interrupted save?)");
-      *distill_ = std::move(scratch);
-    }
-    const auto mmeta = load_module<T>(mp, model_);
-    const std::int64_t mstep = detail::meta_int(mmeta, "step", mp);
-    if (mstep != ostep)
-      throw FormatError("checkpoint '" + dir.string() + "': model.safetensors is at step " + std::to_string(mstep) +
-                        " but optimizer.safetensors at step " + std::to_string(ostep) + " (an interrupted save?)");
-    adamw_.state() = std::move(opt.state);
-    adamw_.set_steps(opt.steps);
-    step_ = mstep;
+  void load_own_files(const std::filesystem::path& dir, std::int64_t optimizer_step) {
+    if (!distill_) return;
+    const std::filesystem::path dp = dir / "distill.safetensors";
+    if (!std::filesystem::exists(dp))
+      throw FormatError("checkpoint '" + dir.string() + "': distill.safetensors is missing (the config distills; "
+                        "was the checkpoint written with loss.distill = 0?)");
+    // Into a scratch copy first, so that a failure below leaves this trainer as it was.
+    Distiller<T> scratch = *distill_;
+    detail::require_same_step(dir, "distill.safetensors", detail::meta_int(load_module<T>(dp, scratch), "step", dp),
+                              optimizer_step);
+    *distill_ = std::move(scratch);
   }
 
- private:
-
-  void report(const StepRecord& r, double) {
-    const bool due = r.step % cfg_.log.every == 0 || r.step == cfg_.optim.steps;
-    if (!due) return;
-    if (csv_) *csv_ << csv_row(r) << std::endl;
-    if (progress_) {
-      const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - run_start_).count();
-      const double done = static_cast<double>(r.step - run_first_);
-      const double eta = done > 0 ? el / done * static_cast<double>(cfg_.optim.steps - r.step) : 0.0;
-      *progress_ << "stage " << stage_ << " step " << r.step << "/" << cfg_.optim.steps << "  loss "
-                 << std::setprecision(4) << r.losses.total << " (rec " << r.losses.rec << ", fk " << r.losses.fk
-                 << (r.losses.dis_weight > 0 ? ", dis " + std::to_string(r.losses.dis) : std::string())
-                 << ")  lr " << r.lr << "  " << std::setprecision(0) << std::fixed << r.frames_per_s
-                 << " frames/s  ETA " << eta << " s" << std::defaultfloat << std::endl;
-    }
-  }
-
-  TrainConfig cfg_;
-  int stage_;
   Model& model_;
-  const data::Batcher<Source>& batcher_;
   const KinematicLoss<T>& loss_;
-  WarmupCosineSchedule schedule_;
-  AdamW<T> adamw_;
   std::unique_ptr<Distiller<T>> distill_;
-  std::int64_t step_ = 0;
-  detail::EpochPlan<Source> plan_{batcher_, "Trainer"};
-  std::ostream* csv_ = nullptr;
-  std::ostream* progress_ = nullptr;
-  std::chrono::steady_clock::time_point run_start_ = std::chrono::steady_clock::now();
-  std::int64_t run_first_ = 0;
+  typename Model::Context ctx_;  // this step's, for the codebook update after the optimiser step
 };
 
 }  // namespace fcm::train
