@@ -6,6 +6,7 @@
 #include <catch2/catch.hpp>
 
 #include <cmath>
+#include <limits>
 #include <string>
 #include <utility>
 #include <vector>
@@ -172,6 +173,8 @@ TEST_CASE("Gru equals its equations run one sample at a time, and padding is ine
   Matrix<double> garbage = x;  // the same valid rows, other padded rows
   for (Index b = 0; b < pad.batch; ++b)
     for (Index t = pad.length(b); t < T; ++t) garbage.row(b * T + t).setConstant(1e3 * (t + 1));
+  garbage(1 * T - 1, 0) = std::numeric_limits<double>::quiet_NaN();  // must not reach any output or gradient
+  garbage(3 * T - 1, 2) = std::numeric_limits<double>::infinity();
   for (bool reverse : {false, true})
     for (bool learn_h0 : {false, true}) {
       DYNAMIC_SECTION("reverse " << reverse << " learned h0 " << learn_h0) {
@@ -200,7 +203,7 @@ TEST_CASE("Gru equals its equations run one sample at a time, and padding is ine
         for (Index b = 0; b < pad.batch; ++b)
           for (Index t = pad.length(b); t < T; ++t) {
             CHECK(dx.row(b * T + t).isZero(0.0));
-            dy.row(b * T + t).setConstant(7.0);
+            dy.row(b * T + t).setConstant(std::numeric_limits<double>::quiet_NaN());
           }
         const auto grads = fcm::named_parameters<double>(gru);
         std::vector<Matrix<double>> first;

@@ -54,7 +54,7 @@ class Gru {
  public:
   struct Context {
     Padding pad;
-    Matrix<T> x;       // [B*T, I]: dW_ih needs it
+    Matrix<T> x;       // [B*T, I], padded rows zeroed: dW_ih needs it
     Matrix<T> y;       // [B*T, H]: the states; y at the previous step is h_{t-1} for dz and dW_hh
     Matrix<T> gates;   // [B*T, 3H]: r, z, n at each valid row
     Matrix<T> hn;      // [B*T, H]: W_hn h_{t-1} + b_hn at each valid row (what r multiplies), for dr
@@ -112,7 +112,11 @@ class Gru {
       }
     }
     for (Index i = 0; i < B; ++i) out.last.row(order[static_cast<size_t>(i)]) = h.row(i);
-    if (ctx) *ctx = Context{pad, x, out.y, std::move(gates), std::move(hn), h0};
+    if (ctx) {
+      Matrix<T> xm = x;  // padded rows zeroed: dW_ih = dgx^T x must not see a NaN there (0 * NaN)
+      zero_padding(xm, pad);
+      *ctx = Context{pad, std::move(xm), out.y, std::move(gates), std::move(hn), h0};
+    }
     return out;
   }
 
