@@ -148,9 +148,8 @@ using branch_output_t = std::remove_cvref_t<decltype(std::declval<const X&>().fo
     std::declval<const Matrix<T>&>(), std::declval<const Padding&>(), std::declval<Rng*>(),
     std::declval<typename X::Context*>()))>;
 
-// Every representation's forward around its own branches, which `branches(out)` runs on h to fill out.z and
-// the branch outputs: the shape checks, z's padded rows set to exactly 0 (a coupling's norms and biases would
-// otherwise fill them), the unweighted losses of the branches it has, and the padding for backward.
+// Every representation's forward around `branches(out)`, which fills out.z and the branch outputs: shape
+// checks, z's padded rows set to exactly 0 (a coupling's biases would fill them), losses, padding for backward.
 template <class Output, class T, class Context, class Branches>
 Output forward_skeleton(std::string_view h_what, std::string_view z_what, const Matrix<T>& h, Index in_dim,
                         Index out_dim, const Padding& pad, Context* ctx, Branches&& branches) {

@@ -12,10 +12,9 @@
 // stage 3 starts and stored in the head (non-trainable), so that the flow works on unit-scale targets
 // whatever the representation's scale (MLD scales its latents for the same reason).
 //
-// The loop is train/trainer.hpp's TrainLoop, as for stages 1-2 (resume is bit-exact: step s uses its own
-// seeded Rng and batch). Checkpoint directory (stage3/): model.safetensors (the head: "text.*", "flow.*",
-// latent statistics; metadata also block, objective), optimizer.safetensors, vocabulary.json (the text
-// encoder's words: needed to rebuild it before loading), log.csv.
+// The loop is stages 1-2's TrainLoop (train/trainer.hpp). Checkpoint directory (stage3/): model.safetensors
+// (the head: "text.*", "flow.*", latent statistics; metadata also block, objective), optimizer.safetensors,
+// vocabulary.json (the text encoder's words: needed to rebuild it before loading), log.csv.
 #pragma once
 
 #include "fcm/core/error.hpp"

@@ -1,25 +1,21 @@
-// The one training loop (TrainLoop) and its stages 1 and 2 (Trainer); stage 3 (FlowTrainer) is in
-// train/flow_stage.hpp. The loop: the step's batch and Rng, zeroed gradients, the global-norm clip,
-// warmup-cosine AdamW, a CSV log, progress lines with ETA, and checkpoints that resume bit-exactly. Trainer:
-// Autoencoder::forward_backward, then the EMA codebook step and, with distillation, the teacher's EMA step.
+// The one training loop (TrainLoop) and stages 1-2 on it (Trainer; stage 3 is train/flow_stage.hpp). The
+// loop: each step's batch and Rng, zeroed gradients, the global-norm clip, warmup-cosine AdamW, a CSV log,
+// progress lines with ETA, and checkpoints that resume bit-exactly. Trainer: Autoencoder::forward_backward,
+// then the EMA codebook step and, with distillation, the teacher's EMA step.
 //
 // Determinism: optimiser step s uses batch (epoch, k) = divmod(s, batches per epoch) of the Batcher's seeded
-// plan (rebuilt alone from its own stream) and a fresh Rng seeded from (seed, stage, s) for dropout,
-// reparameterisation, dead-code resets and flow noise. So the whole run is a function of (config, data, step)
-// and a resumed run needs only the parameters, the AdamW state and the step: no RNG stream has to be saved.
-// (fcm::Rng's Box-Muller spare is private, so its full state could not be serialised anyway.)
+// plan (rebuilt alone from its own stream) and a fresh Rng seeded from the config's seed, the stage and s. So
+// the whole run is a function of (config, data, step) and a resumed run needs only the parameters, the AdamW
+// state and the step: no RNG stream is saved. (fcm::Rng's Box-Muller spare is private, so it could not be.)
 //
-// Checkpoint directory, each file written atomically, in this order:
-//   optimizer.safetensors  "adamw.<param>.exp_avg" / ".exp_avg_sq" [rows, cols]; metadata = the model's plus
-//                          adamw.steps and "adamw.<param>.step" per parameter (the student projection head's
-//                          parameters are "distill.student_head.*")
-//   the stage's own files  Trainer: distill.safetensors, stage 1 with distillation only: the Distiller
-//                          (teacher encoder and mu head, both projection heads, the centre), not needed for
-//                          inference; FlowTrainer: vocabulary.json
-//   model.safetensors      the stage's module in its exact dtype (Trainer: every parameter, incl. the
-//                          codebook's EMA state); metadata step, stage, format "fcm-train-1", the stage's own
-// The step is recorded in every safetensors file and checked to agree on load, so a crash between two writes
-// is detected rather than resumed from a mixed state.
+// Checkpoint directory, each file written atomically, in this order (the step is recorded in every
+// safetensors file and checked to agree on load, so a crash between two writes is detected, not resumed):
+//   optimizer.safetensors  "adamw.<param>.exp_avg" / ".exp_avg_sq" [rows, cols]; metadata = the model's,
+//                          adamw.steps and "adamw.<param>.step" (the student head's are "distill.student_head.*")
+//   the stage's own files  Trainer, stage 1 with distillation only: distill.safetensors, the Distiller (teacher
+//                          encoder and mu head, both projection heads, the centre; not needed for inference)
+//   model.safetensors      the stage's module in its exact dtype (Trainer: every parameter, incl. the codebook's
+//                          EMA state); metadata step, stage, format "fcm-train-1" and the stage's own keys
 #pragma once
 
 #include "fcm/core/error.hpp"
@@ -45,6 +41,7 @@
 #include <ostream>
 #include <sstream>
 #include <string>
+#include <string_view>
 #include <tuple>
 #include <type_traits>
 #include <vector>
@@ -78,9 +75,7 @@ inline void require_same_step(const std::filesystem::path& dir, const std::strin
 
 // Exact dtype (F64 for double) so that a resume is bit-exact.
 template <class T>
-constexpr DType exact_dtype() {
-  return std::is_same_v<T, double> ? DType::F64 : DType::F32;
-}
+constexpr DType exact_dtype() { return std::is_same_v<T, double> ? DType::F64 : DType::F32; }
 
 // optimizer.safetensors: "adamw.<param>.exp_avg" / ".exp_avg_sq", metadata = meta + adamw.steps and the
 // per-parameter step counts.
@@ -113,11 +108,9 @@ LoadedAdamW<T> load_adamw(const std::filesystem::path& file, int stage) {
     throw FormatError("checkpoint '" + file.string() + "': written by stage " + opt.metadata.at("stage") +
                       ", resuming stage " + std::to_string(stage));
   for (auto& [name, m] : opt.tensors) {
-    const auto strip = [&](const std::string& suffix) -> std::string {
-      if (name.rfind("adamw.", 0) == 0 && name.size() > 6 + suffix.size() &&
-          name.compare(name.size() - suffix.size(), suffix.size(), suffix) == 0)
-        return name.substr(6, name.size() - 6 - suffix.size());
-      return {};
+    const auto strip = [&](std::string_view suffix) {  // "adamw.<param><suffix>" -> <param> (else empty)
+      const bool ours = name.starts_with("adamw.") && name.ends_with(suffix) && name.size() > 6 + suffix.size();
+      return ours ? name.substr(6, name.size() - 6 - suffix.size()) : std::string();
     };
     if (std::string p = strip(".exp_avg_sq"); !p.empty()) out.state[p].exp_avg_sq = m;
     else if (std::string q = strip(".exp_avg"); !q.empty()) out.state[q].exp_avg = m;
@@ -163,15 +156,11 @@ class EpochPlan {
 
 }  // namespace detail
 
-// The loop, with what a stage does left to the stage S (class S : public TrainLoop<S, T, Source, Record>,
-// befriending it). S provides
-//   trained()                        the modules one optimiser step updates (visit_parameters)
-//   saved()                          the module of model.safetensors
-//   step_seed(s)                     the seed of step s's Rng
-//   forward_backward(batch, rng, s)  -> Record with the losses; accumulates the gradients of trained()
-//   describe(os, record)             the stage's part of a progress line ("loss ...")
-//   static csv_header()              and csv_row(record) found by argument-dependent lookup
-// and may hide the no-op hooks below. Record has step, lr, grad_norm and frames_per_s, which the loop fills.
+// The loop; a stage S derives from TrainLoop<S, T, Source, Record>, befriends it and provides: trained() (the
+// modules a step updates), saved() (the module of model.safetensors), step_seed(s), forward_backward(batch,
+// rng, s) -> Record with the losses (accumulating trained()'s gradients), describe(os, record) (its part of a
+// progress line), static csv_header() and csv_row(record) (found by argument-dependent lookup); it may hide
+// the no-op hooks below. The loop fills the Record's step, lr, grad_norm and frames_per_s.
 template <class S, class T, class Source, class Record>
 class TrainLoop {
  public:
@@ -259,8 +248,7 @@ class TrainLoop {
     validate(cfg_);
   }
 
-  // The hooks a stage may hide: after the optimiser step (timed with the step); after the step (untimed,
-  // true: a value was added to the record, which is then reported); checkpoint metadata and own files.
+  // Hooks: after the optimiser step (timed); after the step (untimed; true: it added a value, so report).
   void after_update(Rng&, std::int64_t) {}
   bool evaluate(Record&) { return false; }
   void add_metadata(std::map<std::string, std::string>&) const {}
@@ -313,8 +301,7 @@ inline std::string csv_row(const StepRecord& r) {
   o << std::setprecision(9) << r.step << ',' << r.losses.total << ',' << r.losses.rec << ',' << r.losses.fk << ','
     << r.losses.vel << ',' << r.losses.acc << ',' << r.losses.jerk << ',' << r.losses.global << ','
     << r.losses.commit << ',' << r.losses.kl << ',' << r.losses.dis << ',' << r.losses.dis_weight << ','
-    << r.losses.usage << ',' << r.losses.perplexity << ',' << r.lr
-    << ',' << r.grad_norm << ',' << r.frames_per_s;
+    << r.losses.usage << ',' << r.losses.perplexity << ',' << r.lr << ',' << r.grad_norm << ',' << r.frames_per_s;
   return o.str();
 }
 
@@ -347,7 +334,6 @@ class Trainer : public TrainLoop<Trainer<R, Source>, typename R::Scalar, Source,
   using Loop = TrainLoop<Trainer, typename R::Scalar, Source, StepRecord>;
   friend Loop;
   using Loop::cfg_;
-  using Loop::stage_;
 
  public:
   using T = typename R::Scalar;
@@ -377,7 +363,8 @@ class Trainer : public TrainLoop<Trainer<R, Source>, typename R::Scalar, Source,
   TrainedModules<Model, Distiller<T>> trained() { return {model_, distill_.get()}; }
   Model& saved() { return model_; }
   std::uint64_t step_seed(std::int64_t s) const {
-    return data::seed_of(cfg_.seed, 0x73746570ULL, static_cast<std::uint64_t>(stage_), static_cast<std::uint64_t>(s));
+    return data::seed_of(cfg_.seed, 0x73746570ULL, static_cast<std::uint64_t>(this->stage_),
+                         static_cast<std::uint64_t>(s));
   }
 
   StepRecord forward_backward(const data::Batch& batch, Rng& rng, std::int64_t s) {
