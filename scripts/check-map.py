@@ -8,8 +8,9 @@ The map cites code two ways:
   [`Name`](../include/fcm/x/y.hpp#L42)      a symbol and the line that defines it
   [`Class::member`](../include/fcm/x/y.hpp#L42)   a member, looked for after the class's own definition
   `include/fcm/x/y.hpp`                     a file (also tests/, examples/, scripts/, docs/, bench/, models/)
-A definition line is the first one that declares the name: `class Name`, `struct Name`, `concept Name`,
-`enum class Name`, `using Name =`, or the name followed by `(`, ` = ` or `{` outside a comment.
+A definition line is the first that declares the name as a type (`class Name`, `struct Name`, `concept Name`,
+`enum class Name`, `using Name =`, a constexpr variable), else the first where it is followed by `(`, ` = ` or
+`{` outside a comment (a function or a variable).
 """
 import pathlib
 import re
@@ -24,16 +25,19 @@ FILE = re.compile(r"`((?:include|tests|examples|scripts|docs|bench|models|config
 def definition_line(lines, name, start=0):
     """1-based line of the first declaration of `name` at or after line index `start`, else None."""
     n = re.escape(name)
-    patterns = [
-        rf"\b(class|struct|concept|union)\s+{n}\b",
+    type_like = [
+        rf"\b(class|struct|concept|union)\s+{n}\b(?!\s*;)",
         rf"\benum(\s+class)?\s+{n}\b",
         rf"\busing\s+{n}\s*=",
-        rf"(^|[\s*&:>]){n}\s*(\(|=[^=]|\{{)",
+        rf"\bconstexpr\b.*\b{n}\s*(=|\{{)",
     ]
-    for i in range(start, len(lines)):
-        code = lines[i].split("//", 1)[0]
-        if any(re.search(p, code) for p in patterns):
-            return i + 1
+    # A function or variable: the name right after a type (not after `.`, `->` or `(`), then `(`, `=` or `{`.
+    value_like = [rf"(^|[\s*&>]|::){n}\s*(\(|=[^=]|\{{)"]
+    for patterns in (type_like, value_like):
+        for i in range(start, len(lines)):
+            code = lines[i].split("//", 1)[0]
+            if any(re.search(p, code) for p in patterns):
+                return i + 1
     return None
 
 
