@@ -5,6 +5,7 @@
 #include "fcm/eval/prompts.hpp"
 #include "fcm/io/npy.hpp"
 #include "fcm/model.hpp"
+#include "fcm/train/flow_head.hpp"
 #include "fcm/train/trainer.hpp"
 #include "support/paths.hpp"
 #include "support/temp_dir.hpp"
