@@ -2,7 +2,9 @@
 # the two library examples, and their end-to-end tests.
 find_package(CLI11 2.1 REQUIRED CONFIG)
 
-add_executable(flowcomotion flowcomotion.cpp)
+# One source file per command (cli/main.cpp lists them); what they share is in cli/common.{hpp,cpp}.
+add_executable(flowcomotion cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
+  cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp)
 target_link_libraries(flowcomotion PRIVATE fcm::fcm fcm_build_flags CLI11::CLI11)
 target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_VERSION="${PROJECT_VERSION}"
   FCM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/flowcomotion-small")

@@ -1,0 +1,87 @@
+// flowcomotion evaluate --model DIR --data DIR [--split {test|train}] [--stage {1|2}] [--max-clips N]
+//                       [--json FILE]
+//
+// Reconstructs every clip of the Bandai split with the run's model (fcm/eval/reconstruction.hpp) and prints
+// MPJPE, root trajectory error, per-block feature error and codebook usage/perplexity as JSON.
+#include "common.hpp"
+
+#include "fcm/data/bandai.hpp"
+#include "fcm/eval/reconstruction.hpp"
+#include "fcm/io/atomic_file.hpp"
+#include "fcm/motion/features.hpp"
+#include "fcm/train/config.hpp"
+#include "fcm/train/trainer.hpp"
+
+#include <iostream>
+
+namespace fcm_cli {
+namespace {
+
+namespace motion = fcm::motion;
+namespace tr = fcm::train;
+
+struct EvaluateArgs {
+  std::string model, data, json;
+  std::string split = "test";
+  int stage = 0;
+  Index max_clips = 0;
+};
+
+fcm::eval::ReconstructionMetrics evaluate_clips(const tr::TrainConfig& cfg, const fs::path& model_file,
+                                                const fs::path& dir, const std::vector<fcm::data::BandaiClip>& clips) {
+  const Reconstructor reconstruct = load_reconstructor(cfg, model_file);
+  const motion::Normalizer plain = motion::Normalizer::load(dir / "Mean.npy", dir / "Std.npy");
+  const motion::Normalizer norm = plain.with_feature_bias(cfg.data.feat_bias);
+  const Index K = cfg.representation == tr::RepresentationKind::Latent ? 0 : cfg.model.codebook_size;
+  fcm::eval::ReconstructionEvaluator ev(plain.stddev(), K);
+  for (size_t i = 0; i < clips.size(); ++i) {
+    const Matrix<double> f = tr::bandai_clip_features(clips[i].path).cast<double>();
+    if (f.rows() < fcm::kVaeMinFrames) continue;
+    ev.add(f, reconstruct(norm, f));
+    if ((i + 1) % 50 == 0) std::cerr << "flowcomotion: evaluated " << (i + 1) << "/" << clips.size() << " clips" << std::endl;
+  }
+  return ev.finish();
+}
+
+void run_evaluate(const EvaluateArgs& a) {
+  const fs::path dir = a.model;
+  const fs::path model_file = run_model_file(dir, "--model", a.stage);
+  if (!a.json.empty()) check_output(a.json, {".json"}, "metrics must be written to a .json file");
+  if (!fs::is_directory(a.data)) throw UsageError("--data " + a.data + ": not a directory");
+  const tr::TrainConfig cfg = tr::load_config(dir / "config.json");
+  std::vector<fcm::data::BandaiClip> clips = fcm::data::bandai_subset(
+      fcm::data::list_bandai_corpus(a.data), a.split == "test" ? fcm::data::Split::test : fcm::data::Split::train);
+  if (a.max_clips > 0 && static_cast<Index>(clips.size()) > a.max_clips) clips.resize(static_cast<size_t>(a.max_clips));
+  if (clips.empty()) throw fcm::FormatError("--data " + a.data + ": no " + a.split + " clips found");
+  const fcm::eval::ReconstructionMetrics m = evaluate_clips(cfg, model_file, dir, clips);
+  nlohmann::json blocks = nlohmann::json::object();
+  for (size_t k = 0; k < motion::kFeatureBlocks.size(); ++k) blocks[motion::kFeatureBlocks[k].name] = m.block_rmse[k];
+  const nlohmann::json j = {{"model", model_file.string()}, {"representation", tr::to_string(cfg.representation)},
+                            {"split", a.split}, {"clips", m.clips}, {"frames", m.frames},
+                            {"mpjpe_mm", m.mpjpe_mm}, {"global_mpjpe_mm", m.global_mpjpe_mm},
+                            {"root_error_mm", m.root_error_mm}, {"block_rmse_std", blocks},
+                            {"codebook_size", m.codebook_size}, {"codebook_usage", m.codebook_usage},
+                            {"perplexity", m.perplexity}, {"reconstruct_frames_per_s", m.frames_per_s}};
+  std::cout << j.dump(2) << std::endl;
+  if (!a.json.empty()) fcm::write_file_atomically(a.json, j.dump(2) + "\n");
+}
+
+}  // namespace
+
+void add_evaluate(CLI::App& app) {
+  auto a = std::make_shared<EvaluateArgs>();
+  CLI::App* cmd = app.add_subcommand(
+      "evaluate", "reconstruct every clip of a Bandai-Namco split with a trained model; print the metrics as JSON");
+  add_model_option(*cmd, a->model);
+  add_data_option(*cmd, a->data);
+  cmd->add_option("--split", a->split, "which clips: the held-out takes (test) or the training ones")
+      ->check(CLI::IsMember({"test", "train"}));
+  cmd->add_option("--stage", a->stage, "evaluate stage1/ or stage2/ (default: stage 2 if present)")
+      ->check(CLI::IsMember({1, 2}));
+  cmd->add_option("--max-clips", a->max_clips, "evaluate only the first N clips of the split")
+      ->check(CLI::PositiveNumber);
+  cmd->add_option("--json", a->json, "also write the metrics to this .json file");
+  cmd->callback([a] { run_evaluate(*a); });
+}
+
+}  // namespace fcm_cli

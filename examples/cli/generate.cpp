@@ -1,0 +1,233 @@
+// flowcomotion generate --text "..." [--seconds S | --frames N] [--seed K] [--steps N]
+//                       [--solver {euler|heun|midpoint|rk4}] [--cfg S] [--model DIR] [--batch N]
+//                       [--threads N] [--features] [--quiet] --out FILE [--out FILE ...]
+//
+// Text to motion with a trained run directory (fcm/model.hpp): one motion (or --batch N motions with seeds
+// K .. K+N-1, generated as one batch) of --frames N frames, or round(20 S) frames for --seconds S (default 120
+// frames, 6 s, or the model's maximum if that is shorter). Every --out FILE gets every sample; its extension
+// picks the format:
+//   .bvh    the SMPL-22 skeleton (fcm/motion/bvh_export.hpp), 20 fps
+//   .npy    joints (T, 22, 3) float32 metres; with --features the HumanML3D features (T, 263) float32
+//   .html   the self-contained viewer, captioned with the text
+// With --batch N > 1, sample k goes to FILE with "_k" before the extension: out.bvh -> out_0.bvh, out_1.bvh.
+// --steps (default: the run's flow.sample_steps), --solver (default: the run's flow.solver) and --cfg (the
+// guidance scale, default the run's flow.cfg_scale) change the sampler, not the model. A progress bar of the
+// solver steps goes to stderr when stderr is a terminal (not with --quiet); at the end the latency of each
+// phase (text encoding, sampling, decoding) is printed to stderr unless --quiet.
+// --model defaults to FCM_DEFAULT_MODEL_DIR (set by the build; "models/flowcomotion-small" otherwise).
+//
+// Errors: exit 2 for bad usage (bad option, empty text, a length outside the model's range, a model directory
+// that does not exist), 1 for bad data (a corrupt run directory) or I/O. Outputs: every file is first written
+// completely under a temporary name next to it, and only when all are written are they renamed into place,
+// so a failure leaves no output (nor temporary file) behind. Same inputs, seed and --threads: byte-identical
+// files.
+#include "common.hpp"
+
+#include "fcm/io/atomic_file.hpp"
+#include "fcm/model.hpp"
+#include "fcm/motion/skeleton.hpp"
+#include "fcm/text/vocabulary.hpp"
+
+#include <unistd.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <iostream>
+#include <utility>
+
+namespace fcm_cli {
+
+// The one definition, so that only this file instantiates every model type fcm::AnyModel can load.
+fcm::AnyModel load_model(const std::string& dir, const std::string& solver) {
+  // A model directory that does not exist is a usage error; one that exists but is broken is bad data.
+  std::error_code ec;
+  if (!fs::is_directory(dir, ec))
+    throw UsageError("--model " + dir + ": not a directory (a run directory written by flowcomotion train)");
+  try {
+    return fcm::AnyModel::load(dir, solver);
+  } catch (const fcm::IoError& e) {
+    throw fcm::FormatError(std::string("--model: ") + e.what());  // a file of the run is missing: bad data
+  }
+}
+
+namespace {
+
+// FILE with "_k" before its extension.
+std::string numbered(const std::string& file, Index k) {
+  const fs::path p(file);
+  return (p.parent_path() / (p.stem().string() + "_" + std::to_string(k) + p.extension().string())).string();
+}
+
+// Every output written in full under a temporary name next to it first; commit() renames them all. Files
+// not committed (an exception on the way) are removed when the object goes away.
+class StagedOutputs {
+ public:
+  StagedOutputs() = default;
+  StagedOutputs(const StagedOutputs&) = delete;
+  StagedOutputs& operator=(const StagedOutputs&) = delete;
+  ~StagedOutputs() {
+    for (const auto& s : staged_) {
+      std::error_code ec;
+      fs::remove(s.first, ec);
+    }
+  }
+
+  // write(path) writes the whole file at path (atomically itself, e.g. fcm::save_npy).
+  template <class Write>
+  void add(const std::string& out, Write&& write) {
+    fs::path tmp = out;
+    tmp += ".gen-" + std::to_string(static_cast<long>(::getpid())) + "-" + std::to_string(staged_.size());
+    staged_.emplace_back(tmp, out);
+    writing(out, [&] { write(tmp); });
+  }
+
+  void commit() {
+    for (auto& [tmp, out] : staged_) {
+      std::error_code ec;
+      fs::rename(tmp, out, ec);
+      if (ec) throw fcm::IoError(out.string() + ": cannot rename the finished file into place: " + ec.message());
+    }
+    staged_.clear();
+  }
+
+ private:
+  std::vector<std::pair<fs::path, fs::path>> staged_;
+};
+
+// "[#######.............]  7/20 steps" redrawn in place.
+class ProgressBar {
+ public:
+  explicit ProgressBar(bool on) : on_(on) {}
+  void operator()(int done, int total) {
+    if (!on_) return;
+    const int width = 30, fill = total > 0 ? done * width / total : width;
+    std::fprintf(stderr, "\rflowcomotion: sampling [%s%s] %d/%d steps", std::string(static_cast<size_t>(fill), '#').c_str(),
+                 std::string(static_cast<size_t>(width - fill), '.').c_str(), done, total);
+    if (done >= total) std::fprintf(stderr, "\n");
+    std::fflush(stderr);
+  }
+
+ private:
+  bool on_;
+};
+
+struct GenerateArgs {
+  std::string text;
+  std::optional<double> seconds;
+  std::optional<Index> frames;
+  std::uint64_t seed = 0;
+  int steps = 0;       // 0: the run's flow.sample_steps
+  std::string solver;  // "": the run's flow.solver
+  std::optional<double> cfg;
+  std::string model = FCM_DEFAULT_MODEL_DIR;
+  Index batch = 1;
+  int threads = 1;
+  bool features = false;
+  bool quiet = false;
+  std::vector<std::string> out;
+};
+
+void run_generate(const GenerateArgs& a) {
+  std::vector<std::string> files;
+  for (const std::string& o : a.out) {
+    check_output(o, {".bvh", ".npy", ".html"}, "--out must be a .bvh, .html, .npy file");
+    for (Index k = 0; k < a.batch; ++k) files.push_back(a.batch > 1 ? numbered(o, k) : o);
+  }
+  {
+    std::set<std::string> seen;
+    for (const std::string& f : files)
+      if (!seen.insert(fs::weakly_canonical(f).string()).second) throw UsageError("--out " + f + " is given twice");
+  }
+  if (a.features && std::none_of(a.out.begin(), a.out.end(), [](const std::string& o) { return lower_extension(o) == ".npy"; }))
+    throw UsageError("--features applies to .npy outputs only, and no --out is a .npy file");
+  if (a.text.empty() || fcm::text::tokenize_caption(a.text).empty())
+    throw UsageError("--text '" + a.text + "': needs at least one word, e.g. \"a person walks forward\"");
+  if (a.seconds && !(std::isfinite(*a.seconds) && *a.seconds > 0))
+    throw UsageError("--seconds " + std::to_string(*a.seconds) + ": must be a finite number > 0");
+  if (a.cfg && !(std::isfinite(*a.cfg) && *a.cfg >= 0))
+    throw UsageError("--cfg " + std::to_string(*a.cfg) + ": must be a finite number >= 0");
+
+  fcm::AnyModel model = load_model(a.model, a.solver);
+  model.set_threads(a.threads);
+  const Index lo = model.min_frames(), hi = model.max_frames();
+  const Index frames = a.frames ? *a.frames
+                       : a.seconds ? static_cast<Index>(std::llround(*a.seconds * fcm::motion::kFps))
+                                   : std::min<Index>(120, hi);
+  if (frames < lo || frames > hi) {
+    const std::string asked = a.seconds ? "--seconds " + fixed(*a.seconds, 2) + " (" + std::to_string(frames) + " frames)"
+                                        : "--frames " + std::to_string(frames);
+    throw UsageError(asked + ": outside the model's range of " + std::to_string(lo) + " to " + std::to_string(hi) +
+                     " frames (" + fixed(lo / fcm::motion::kFps, 2) + " to " + fixed(hi / fcm::motion::kFps, 2) +
+                     " s at 20 fps)");
+  }
+
+  std::vector<fcm::GenerateRequest> req;
+  for (Index k = 0; k < a.batch; ++k) req.push_back({a.text, frames, a.seed + static_cast<std::uint64_t>(k)});
+  fcm::GenerateOptions opt;
+  opt.steps = a.steps;
+  opt.cfg_scale = a.cfg;
+  ProgressBar bar(!a.quiet && ::isatty(STDERR_FILENO));
+  opt.progress = [&bar](int done, int total) { bar(done, total); };
+  const std::vector<fcm::Generated> out = model.generate_batch(req, opt);
+
+  StagedOutputs staged;
+  for (const std::string& o : a.out) {
+    const std::string ext = lower_extension(o);
+    for (Index k = 0; k < a.batch; ++k) {
+      const fcm::Generated& g = out[static_cast<size_t>(k)];
+      if (!g.joints.allFinite() || !g.features.allFinite())
+        throw fcm::FormatError("the model generated non-finite values (seed " + std::to_string(g.seed) + ")");
+      const std::string file = a.batch > 1 ? numbered(o, k) : o;
+      if (ext == ".npy") {
+        staged.add(file, [&](const fs::path& p) {
+          if (a.features)
+            save_features_npy(p, g.features);
+          else
+            save_joints_npy(p, g.joints);
+        });
+      } else if (ext == ".bvh") {
+        const std::string text = bvh_text(g.joints);
+        staged.add(file, [&](const fs::path& p) { fcm::write_file_atomically(p, text); });
+      } else {
+        const std::string html = viewer_html(g.joints, g.caption, "flowcomotion: " + g.caption);
+        staged.add(file, [&](const fs::path& p) { fcm::write_file_atomically(p, html); });
+      }
+    }
+  }
+  staged.commit();
+  if (!a.quiet) {
+    const fcm::GenerationTimes& t = out.front().seconds;
+    std::cerr << "flowcomotion: " << a.batch << " x " << frames << " frames (" << fixed(frames / fcm::motion::kFps, 2)
+              << " s) with " << model.description() << "; text encoding " << fixed(t.text, 3) << " s, sampling "
+              << fixed(t.sampling, 3) << " s, decoding " << fixed(t.decoding, 3) << " s" << std::endl;
+  }
+}
+
+}  // namespace
+
+void add_generate(CLI::App& app) {
+  auto a = std::make_shared<GenerateArgs>();
+  CLI::App* cmd =
+      app.add_subcommand("generate", "generate motions from text with a trained model; write .bvh, .npy or .html");
+  cmd->add_option("--text", a->text, "what the motion shows, e.g. \"a person walks forward, then turns left\"")->required();
+  CLI::Option* seconds =
+      add_optional(*cmd, "--seconds", a->seconds, "length in seconds (20 fps; default 6, or the model's maximum)");
+  seconds->excludes(add_optional(*cmd, "--frames", a->frames, "length in frames at 20 fps"));
+  cmd->add_option("--seed", a->seed, "noise seed; --batch N uses seeds K .. K+N-1 (default 0)");
+  add_sampler_options(*cmd, a->steps, a->solver);
+  add_optional(*cmd, "--cfg", a->cfg, "classifier-free guidance scale >= 0 (default: the run's flow.cfg_scale)")
+      ->check(CLI::NonNegativeNumber);
+  add_model_option(*cmd, a->model);
+  cmd->add_option("--batch", a->batch, "N samples as one batch; FILE.ext becomes FILE_0.ext .. FILE_{N-1}.ext")
+      ->check(CLI::Range(Index(1), Index(4096)));
+  cmd->add_option("--threads", a->threads, "threads per network evaluation (results depend only on this count)")
+      ->check(CLI::Range(1, 256));
+  cmd->add_flag("--features", a->features, ".npy outputs hold the (T, 263) features instead of (T, 22, 3) joints");
+  cmd->add_flag("--quiet", a->quiet, "no progress bar and no timings on stderr");
+  cmd->add_option("--out", a->out, "output .bvh, .npy or .html (repeat for several)")->required();
+  cmd->callback([a] { run_generate(*a); });
+}
+
+}  // namespace fcm_cli

@@ -1,0 +1,91 @@
+// flowcomotion: the command-line tool. One file per command, each registering itself with add_<command>:
+//   convert        convert.cpp        a motion between BVH, SMPL-22 joints and HumanML3D features
+//   view           view.cpp           a self-contained HTML viewer of a motion
+//   train          train.cpp          representation stages 1 and 2, the text encoder and flow head (stage 3)
+//   reconstruct    reconstruct.cpp    a motion encoded and decoded by a trained run
+//   evaluate       evaluate.cpp       reconstruction metrics of a trained run over a Bandai split, as JSON
+//   generate       generate.cpp       motions from text with a trained run
+//   check-prompts  check_prompts.cpp  a trained run scored on kinematic prompt checks
+// What they share (motion inputs and outputs, options, run directories) is declared in common.hpp.
+//
+// Exit status: 0 success; 1 bad input data or a file that cannot be read or written; 2 bad usage (unknown
+// option or value, missing argument, an option that does not apply to the input). Every failure prints
+// exactly one line, "flowcomotion: error: ...", on stderr. Every output is written atomically (a temporary
+// file in OUT's directory renamed over OUT), so a failure never leaves OUT behind, nor a partial or
+// temporary file, and an existing OUT keeps its old contents.
+#include "common.hpp"
+
+#include <algorithm>
+#include <exception>
+#include <iostream>
+#include <new>
+
+#ifndef FCM_TOOL_VERSION
+#define FCM_TOOL_VERSION "0.1.0"
+#endif
+
+namespace {
+
+// One line, whatever the message holds.
+std::string one_line(std::string s) {
+  for (char& c : s)
+    if (c == '\n' || c == '\r') c = ' ';
+  while (!s.empty() && s.back() == ' ') s.pop_back();
+  return s;
+}
+
+int fail(const std::string& message, int code) {
+  std::cerr << "flowcomotion: error: " << one_line(message) << std::endl;
+  return code;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"flowcomotion: convert motions between BVH, SMPL-22 joints and HumanML3D features, view them, train the "
+               "motion representation and reconstruct motions with it",
+               "flowcomotion"};
+  app.set_version_flag("--version", std::string("flowcomotion ") + FCM_TOOL_VERSION);
+  app.require_subcommand(1);
+  app.footer(
+      "Inputs: IN.bvh (needs --skeleton), IN.npy of shape (T, 22, 3) (SMPL-22 joints, metres, Y up, 20 fps) or\n"
+      "(T, 263) (HumanML3D features). Exit status: 0 ok, 1 bad data or I/O, 2 bad usage. Outputs are written\n"
+      "atomically: on failure nothing is created and an existing OUT is left as it was.");
+  for (void (*add)(CLI::App&) : {fcm_cli::add_convert, fcm_cli::add_view, fcm_cli::add_train, fcm_cli::add_reconstruct,
+                                 fcm_cli::add_evaluate, fcm_cli::add_generate, fcm_cli::add_check_prompts})
+    add(app);
+  const std::vector<CLI::App*> commands = app.get_subcommands([](CLI::App*) { return true; });
+
+  // CLI11 would call an unknown command "A subcommand is required"; name it instead.
+  const auto is_command = [&](const std::string& word) {
+    return std::any_of(commands.begin(), commands.end(), [&](const CLI::App* c) { return c->get_name() == word; });
+  };
+  if (argc > 1 && argv[1][0] != '-' && !is_command(argv[1])) {
+    std::string names;
+    for (size_t i = 0; i < commands.size(); ++i)
+      names += (i == 0 ? "" : i + 1 == commands.size() ? " or " : ", ") + commands[i]->get_name();
+    return fail("unknown command '" + std::string(argv[1]) + "' (expected " + names + "; see flowcomotion --help)", 2);
+  }
+  // Each command runs as its subcommand's callback, inside parse().
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::CallForHelp& e) {
+    return app.exit(e);
+  } catch (const CLI::CallForAllHelp& e) {
+    return app.exit(e);
+  } catch (const CLI::CallForVersion& e) {
+    return app.exit(e);
+  } catch (const CLI::ParseError& e) {
+    std::string help = "flowcomotion --help";
+    const auto parsed = std::find_if(commands.begin(), commands.end(), [](const CLI::App* c) { return c->parsed(); });
+    if (parsed != commands.end()) help = "flowcomotion " + (*parsed)->get_name() + " --help";
+    return fail(std::string(e.what()) + " (see " + help + ")", 2);
+  } catch (const fcm_cli::UsageError& e) {
+    return fail(e.what(), 2);
+  } catch (const std::bad_alloc&) {
+    return fail("out of memory", 1);
+  } catch (const std::exception& e) {
+    return fail(e.what(), 1);
+  }
+  return 0;
+}

@@ -1,0 +1,246 @@
+// flowcomotion train --stage {1|2|3} --config FILE --data DIR --out DIR [--resume]
+//
+// Representation stage 1 (encoder + representation + decoder) or 2 (decoder fine-tuning, stage 1's model
+// from OUT/stage1) on the training split of a Bandai-Namco data root DIR (dataset-1/, dataset-2/); features
+// are cached in OUT/cache. OUT gets config.json, Mean.npy / Std.npy (statistics of the stage 1 training
+// features), stageN/{model,optimizer}.safetensors and stageN/log.csv; progress goes to stderr. --resume
+// continues stage N bit-exactly from its checkpoint. Stage 3 trains the text encoder and the flow head
+// (config "flow") on OUT's frozen stage 2 model (stage 1 if there is none) into OUT/stage3, logging the
+// held-out flow loss of the test takes.
+#include "common.hpp"
+#include "representation.hpp"
+
+#if defined(__GLIBC__)
+#include <malloc.h>
+#endif
+
+#include "fcm/data/bandai.hpp"
+#include "fcm/data/cache.hpp"
+#include "fcm/io/atomic_file.hpp"
+#include "fcm/io/npy.hpp"
+#include "fcm/motion/features.hpp"
+#include "fcm/train/config.hpp"
+#include "fcm/train/flow_stage.hpp"
+#include "fcm/train/trainer.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <fstream>
+#include <iostream>
+
+namespace fcm_cli {
+namespace {
+
+namespace motion = fcm::motion;
+namespace tr = fcm::train;
+using fcm::data::BandaiDataset;
+
+constexpr const char* kFeatureCodeVersion = "bandai-features-1";
+
+struct TrainArgs {
+  int stage = 1;
+  std::string config, data, out;
+  bool resume = false;
+};
+
+// Mean and std of every feature dimension over all frames of the dataset (how HumanML3D's Mean.npy / Std.npy
+// are made), the std floored so a constant dimension does not divide by 0.
+void write_statistics(const fs::path& out, const BandaiDataset& ds) {
+  const Index D = motion::kFeatureDim;
+  Eigen::RowVectorXd sum = Eigen::RowVectorXd::Zero(D), sq = Eigen::RowVectorXd::Zero(D);
+  double n = 0;
+  for (size_t i = 0; i < ds.size(); ++i) {
+    const Matrix<double> m = ds.motion(i).cast<double>();
+    sum += m.colwise().sum();
+    sq += m.array().square().matrix().colwise().sum();
+    n += static_cast<double>(m.rows());
+  }
+  const Eigen::RowVectorXd mean = sum / n;
+  Eigen::RowVectorXd var = sq / n - mean.array().square().matrix();
+  Matrix<float> mf(1, D), sf(1, D);
+  for (Index d = 0; d < D; ++d) {
+    mf(0, d) = static_cast<float>(mean(d));
+    sf(0, d) = static_cast<float>(std::max(std::sqrt(std::max(var(d), 0.0)), 1e-3));
+  }
+  fcm::save_npy((out / "Mean.npy").string(), mf, {D});
+  fcm::save_npy((out / "Std.npy").string(), sf, {D});
+}
+
+// stageN/log.csv, appended to when resuming.
+std::ofstream open_log(const fs::path& stage_dir, bool resume) {
+  std::ofstream csv(stage_dir / "log.csv", resume ? std::ios::app : std::ios::trunc);
+  if (!csv) throw fcm::IoError((stage_dir / "log.csv").string() + ": cannot open for writing");
+  csv.seekp(0, std::ios::end);
+  return csv;
+}
+
+// Stages 1 and 2.
+template <class R>
+void train_with(const tr::TrainConfig& cfg, const TrainArgs& a, const BandaiDataset& ds) {
+  const fs::path out = a.out, stage_dir = out / ("stage" + std::to_string(a.stage));
+  if (a.stage == 1 && !a.resume) write_statistics(out, ds);
+  const motion::Normalizer norm = run_normalizer(out, cfg.data.feat_bias);
+  fcm::data::BatchConfig bc;
+  bc.batch_size = cfg.data.batch_size;
+  bc.bucket_width = cfg.data.bucket_width;
+  bc.crop.max_length = cfg.data.max_length;
+  bc.seed = fcm::data::seed_of(cfg.seed, static_cast<std::uint64_t>(a.stage));
+  const fcm::data::Batcher<BandaiDataset> batcher(ds, bc, &norm);
+  const fcm::KinematicLoss<float> loss(a.stage == 1 ? cfg.loss.stage1 : cfg.loss.stage2, norm);
+  tr::Autoencoder<R> model(cfg.model);
+  fcm::initialize<float>(model, cfg.seed);
+  if (a.stage == 2 && !a.resume) fcm::load_module<float>(out / "stage1" / "model.safetensors", model);
+  tr::Trainer<R, BandaiDataset> trainer(cfg, a.stage, model, batcher, loss);
+  if (a.resume) trainer.load(stage_dir);
+  fs::create_directories(stage_dir);
+  std::ofstream csv = open_log(stage_dir, a.resume);
+  trainer.set_log(&csv);
+  trainer.set_progress(&std::cerr);
+  trainer.run(cfg.optim.steps, stage_dir);
+}
+
+// Every training step frees and re-allocates tens of MB of saved forward state. glibc hands such blocks back
+// to the OS and pages them in again on the next step, which made training forwards 2-3x slower
+// (bench/bench_repr.cpp, docs/benchmarks.md). The tool keeps freed memory in the process instead.
+void keep_freed_memory() {
+#if defined(__GLIBC__)
+  mallopt(M_MMAP_THRESHOLD, 32 << 20);  // glibc's maximum on 64-bit: larger blocks still use mmap
+  mallopt(M_TRIM_THRESHOLD, 1 << 30);
+#endif
+}
+
+// Stage 3: the learned text encoder and the flow head on the frozen stage 2 (or stage 1) model of OUT,
+// trained on the training split, with the held-out flow loss of the test split in the log.
+template <class Block>
+void train_flow_with(const tr::TrainConfig& cfg, const TrainArgs& a, const tr::LatentEncoder<float>& encode,
+                     const BandaiDataset& train_ds, const BandaiDataset& test_ds, const motion::Normalizer& norm) {
+  const fs::path stage_dir = fs::path(a.out) / "stage3";
+  fcm::data::BatchConfig bc;
+  bc.batch_size = cfg.flow.batch_size;
+  bc.bucket_width = cfg.data.bucket_width;
+  bc.crop.max_length = cfg.flow.max_length;
+  bc.seed = fcm::data::seed_of(cfg.seed, 3);
+  const fcm::data::Batcher<BandaiDataset> batcher(train_ds, bc, &norm);
+  fcm::data::BatchConfig hc = bc;
+  hc.seed = fcm::data::seed_of(cfg.seed, 0x74657374ULL);
+  const fcm::data::Batcher<BandaiDataset> heldout(test_ds, hc, &norm);
+  const fcm::text::Vocabulary vocab = a.resume ? fcm::text::Vocabulary::load(stage_dir / "vocabulary.json")
+                                               : tr::build_vocabulary(tr::all_captions(train_ds, 16), cfg.flow);
+  tr::FlowHead<Block> head(vocab, cfg.flow, cfg.model.z_dim());
+  fcm::initialize<float>(head, fcm::data::seed_of(cfg.seed, 3));
+  if (!a.resume) {
+    std::cerr << "flowcomotion: latent statistics over the training clips" << std::endl;
+    const auto [mean, sd] = tr::latent_statistics<float>(encode, cfg.model.z_dim(), batcher);
+    head.set_latent_statistics(mean, sd);
+  }
+  tr::FlowTrainer<Block, BandaiDataset> trainer(cfg, encode, head, batcher, &heldout);
+  if (a.resume) trainer.load(stage_dir);
+  fs::create_directories(stage_dir);
+  if (!a.resume) fcm::write_file_atomically(stage_dir / "config.json", tr::to_json(cfg).dump(2) + "\n");
+  std::ofstream csv = open_log(stage_dir, a.resume);
+  trainer.set_log(&csv);
+  trainer.set_progress(&std::cerr);
+  trainer.run(cfg.flow.optim.steps, stage_dir);
+}
+
+template <class R>
+void train_stage3_with(const tr::TrainConfig& cfg, const TrainArgs& a, const BandaiDataset& train_ds,
+                       const BandaiDataset& test_ds) {
+  const fs::path out = a.out;
+  const motion::Normalizer norm = run_normalizer(out, cfg.data.feat_bias);
+  tr::Autoencoder<R> rep(cfg.model);
+  fcm::load_module<float>(run_model_file(out, "--out"), rep);
+  const tr::LatentEncoder<float> encode = tr::frozen_encoder(rep);
+  if (cfg.flow.block == tr::FlowBlockKind::Orbit)
+    train_flow_with<fcm::OrbitBlock<float>>(cfg, a, encode, train_ds, test_ds, norm);
+  else
+    train_flow_with<fcm::NovaBlock<float>>(cfg, a, encode, train_ds, test_ds, norm);
+}
+
+// The run's earlier stages must have trained the model (and, resuming stage 3, the flow head) this
+// configuration describes; and a stage is only resumed, never overwritten.
+void check_run_directory(const tr::TrainConfig& cfg, const TrainArgs& a) {
+  const fs::path out = a.out, stage_dir = out / ("stage" + std::to_string(a.stage));
+  if (a.resume && !fs::exists(stage_dir / "model.safetensors"))
+    throw UsageError("--resume: no checkpoint in " + stage_dir.string());
+  if (!a.resume && fs::exists(stage_dir / "model.safetensors"))
+    throw UsageError(stage_dir.string() + " already holds a checkpoint (pass --resume to continue it)");
+  if (a.stage >= 2 && !fs::exists(out / "stage1" / "model.safetensors"))
+    throw UsageError("--stage " + std::to_string(a.stage) + " needs stage 1's model in " + (out / "stage1").string() +
+                     " (run --stage 1 first)");
+  if (a.stage >= 2 || a.resume) {
+    const tr::TrainConfig recorded = tr::load_config(out / "config.json");
+    if (tr::to_json(recorded)["model"] != tr::to_json(cfg)["model"] || recorded.representation != cfg.representation)
+      throw UsageError("--config " + a.config + ": the model differs from the one recorded in " +
+                       (out / "config.json").string());
+  }
+  if (a.stage == 3 && a.resume) {
+    // The flow head's architecture; the optimisation and sampling settings may change.
+    const auto head_of = [](const tr::TrainConfig& c) {
+      nlohmann::json f = tr::to_json(c)["flow"];
+      for (const char* k : {"optim", "eval_every", "eval_batches", "sample_steps", "solver", "cfg_scale"}) f.erase(k);
+      return f;
+    };
+    if (head_of(tr::load_config(stage_dir / "config.json")) != head_of(cfg))
+      throw UsageError("--config " + a.config + ": the flow head differs from the one recorded in " +
+                       (stage_dir / "config.json").string());
+  }
+}
+
+// The split's clips, at most cfg.data.max_clips of them; FormatError naming `what` if there are none.
+std::vector<fcm::data::BandaiClip> split_clips(const tr::TrainConfig& cfg, const TrainArgs& a,
+                                               fcm::data::Split split, const std::string& what) {
+  std::vector<fcm::data::BandaiClip> clips = fcm::data::bandai_subset(fcm::data::list_bandai_corpus(a.data), split);
+  if (cfg.data.max_clips > 0 && static_cast<Index>(clips.size()) > cfg.data.max_clips)
+    clips.resize(static_cast<size_t>(cfg.data.max_clips));
+  if (clips.empty()) throw fcm::FormatError("--data " + a.data + ": no " + what + " clips found");
+  return clips;
+}
+
+void run_train(const TrainArgs& a) {
+  keep_freed_memory();
+  const tr::TrainConfig cfg = tr::load_config(a.config);
+  const fs::path out = a.out;
+  if (!fs::is_directory(a.data)) throw UsageError("--data " + a.data + ": not a directory");
+  check_run_directory(cfg, a);
+  const std::vector<fcm::data::BandaiClip> clips = split_clips(cfg, a, fcm::data::Split::train, "training");
+  fs::create_directories(out);
+  if (a.stage == 1 && !a.resume) fcm::write_file_atomically(out / "config.json", tr::to_json(cfg).dump(2) + "\n");
+  fcm::data::FeatureCache cache({out / "cache", "bandai", "fps=20;target=frame0", kFeatureCodeVersion},
+                                [](const fs::path& p) { return tr::bandai_clip_features(p); });
+  const fcm::data::BandaiDatasetConfig dataset_config{0, 16, 4};
+  std::cerr << "flowcomotion: loading " << clips.size() << " clips" << std::endl;
+  const BandaiDataset ds(clips, cache.as_processor(), dataset_config);
+  std::optional<BandaiDataset> test_ds;
+  if (a.stage == 3) {
+    const std::vector<fcm::data::BandaiClip> test = split_clips(cfg, a, fcm::data::Split::test, "held-out");
+    std::cerr << "flowcomotion: loading " << test.size() << " held-out clips" << std::endl;
+    test_ds.emplace(test, cache.as_processor(), dataset_config);
+  }
+  with_representation(cfg.representation, [&]<class R>(std::type_identity<R>) {
+    if (a.stage == 3)
+      train_stage3_with<R>(cfg, a, ds, *test_ds);
+    else
+      train_with<R>(cfg, a, ds);
+  });
+}
+
+}  // namespace
+
+void add_train(CLI::App& app) {
+  auto a = std::make_shared<TrainArgs>();
+  CLI::App* cmd =
+      app.add_subcommand("train", "train stage 1, 2 (representation) or 3 (flow head) on a Bandai-Namco data root");
+  cmd->add_option("--stage", a->stage,
+                  "1: encoder, representation and decoder; 2: decoder fine-tuning; 3: text encoder and flow head "
+                  "on the frozen representation")
+      ->required()
+      ->check(CLI::IsMember({1, 2, 3}));
+  cmd->add_option("--config", a->config, "JSON training configuration (see configs/tiny.json)")->required();
+  add_data_option(*cmd, a->data);
+  cmd->add_option("--out", a->out, "run directory (config, statistics, cache, checkpoints, logs)")->required();
+  cmd->add_flag("--resume", a->resume, "continue the stage from its checkpoint in OUT");
+  cmd->callback([a] { run_train(*a); });
+}
+
+}  // namespace fcm_cli
