@@ -2,10 +2,7 @@
 // instead keeps compile times down for translation units that need less.
 #pragma once
 
-#define FCM_VERSION_MAJOR 0
-#define FCM_VERSION_MINOR 1
-#define FCM_VERSION_PATCH 0
-
+#include "fcm/core/abi.hpp"  // FCM_VERSION_MAJOR / _MINOR / _PATCH
 #include "fcm/core.hpp"
 #include "fcm/data.hpp"
 #include "fcm/eval.hpp"

@@ -7,6 +7,7 @@
 // and non-trainable, so a checkpoint of the module holds it and AdamW skips it).
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/repr/vae.hpp"
@@ -14,7 +15,7 @@
 
 #include <string>
 
-namespace fcm::run {
+namespace fcm::inline FCM_ABI::run {
 
 template <class R>
 typename R::Config representation_config(const ModelConfig& m) {

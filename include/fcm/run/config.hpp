@@ -27,6 +27,7 @@
 // has a latent branch (hybrid, latent); the token representation has none, so it trains without it.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/flow/solver.hpp"
@@ -43,7 +44,7 @@
 #include <tuple>
 #include <vector>
 
-namespace fcm::run {
+namespace fcm::inline FCM_ABI::run {
 
 struct ModelConfig {
   Index d_model = 256;       // encoder / decoder width (§4 "256 dimension latent")

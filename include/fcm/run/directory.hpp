@@ -6,6 +6,7 @@
 // The file names are spelled here only; the messages of a missing file name the directory and the file.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/motion/features.hpp"
 #include "fcm/run/config.hpp"
@@ -15,7 +16,7 @@
 #include <system_error>
 #include <utility>
 
-namespace fcm::run {
+namespace fcm::inline FCM_ABI::run {
 
 inline constexpr const char* kConfigFile = "config.json";
 inline constexpr const char* kMeanFile = "Mean.npy";

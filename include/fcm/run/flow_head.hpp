@@ -3,6 +3,7 @@
 // section of a TrainConfig. Stage 3's trainer (train/flow_stage.hpp) trains it; fcm/model.hpp loads it.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/flow/flow_matching.hpp"
@@ -15,7 +16,7 @@
 #include <utility>
 #include <vector>
 
-namespace fcm::run {
+namespace fcm::inline FCM_ABI::run {
 
 inline text::WordTextEncoderConfig word_encoder_config(const FlowStageConfig& f) {
   text::WordTextEncoderConfig t;

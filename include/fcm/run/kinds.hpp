@@ -3,6 +3,7 @@
 // writer, the messages and every switch over a kind (fcm/model.hpp, the CLI) go through it.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/flow/blocks.hpp"
 #include "fcm/repr/representation.hpp"
@@ -14,7 +15,7 @@
 #include <type_traits>
 #include <utility>
 
-namespace fcm::run {
+namespace fcm::inline FCM_ABI::run {
 
 enum class RepresentationKind { Hybrid, Latent, Token };
 enum class FlowBlockKind { Orbit, Nova };

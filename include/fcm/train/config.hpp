@@ -2,9 +2,10 @@
 // without including the trainers; these are the names it had here.
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/run/config.hpp"
 
-namespace fcm::train {
+namespace fcm::inline FCM_ABI::train {
 
 using run::DataConfig, run::DistillConfig, run::FlowBlockKind, run::FlowStageConfig, run::LogConfig,
     run::LossConfig, run::ModelConfig, run::OptimConfig, run::RepresentationKind, run::TextModelConfig,

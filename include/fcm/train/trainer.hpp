@@ -18,6 +18,7 @@
 //                          EMA state); metadata step, stage, format "fcm-train-1" and the stage's own keys
 #pragma once
 
+#include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
@@ -46,7 +47,7 @@
 #include <type_traits>
 #include <vector>
 
-namespace fcm::train {
+namespace fcm::inline FCM_ABI::train {
 namespace detail {
 
 inline std::int64_t meta_int(const std::map<std::string, std::string>& m, const std::string& key,
