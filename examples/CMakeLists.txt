@@ -6,6 +6,13 @@ find_package(CLI11 2.1 REQUIRED CONFIG)
 add_executable(flowcomotion cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
   cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp)
 target_link_libraries(flowcomotion PRIVATE fcm::fcm fcm_build_flags CLI11::CLI11)
+# Compiled as two unity translation units, one per core: each command file alone re-parses CLI11, Eigen and
+# most of fcm, which made ten separate files cost ~4x the compile time of one. The files stay separate to read.
+set_target_properties(flowcomotion PROPERTIES UNITY_BUILD ON UNITY_BUILD_MODE GROUP)
+set_source_files_properties(cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
+  PROPERTIES UNITY_GROUP tool_a)
+set_source_files_properties(cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp
+  PROPERTIES UNITY_GROUP tool_b)
 target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_VERSION="${PROJECT_VERSION}"
   FCM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/flowcomotion-small")
 install(TARGETS flowcomotion RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
