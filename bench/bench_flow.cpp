@@ -43,7 +43,7 @@ void randomize(Model& model) {
 }
 
 // glibc would hand the freed per-call buffers back to the OS and fault them in again on the next call
-// (examples/flowcomotion.cpp does the same for its own process).
+// (examples/cli/train.cpp does the same for its own process).
 void keep_freed_memory() {
 #if defined(__GLIBC__)
   static const bool once = [] {
