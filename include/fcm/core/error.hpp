@@ -10,7 +10,12 @@
 
 #include "fcm/core/abi.hpp"
 
+#include <cstddef>
+#include <functional>
+#include <iterator>
 #include <stdexcept>
+#include <string>
+#include <string_view>
 
 namespace fcm::inline FCM_ABI {
 
@@ -40,5 +45,19 @@ struct FormatError : Error {
 struct IoError : Error {
   using Error::Error;
 };
+
+// "a, b or c": the choices a message lists after "expected"; name(choice) gives each one's text.
+template <class Choices, class Name = std::identity>
+std::string choices_text(const Choices& choices, Name name = {}) {
+  const std::size_t n = std::size(choices);
+  std::string s;
+  std::size_t i = 0;
+  for (const auto& c : choices) {
+    if (i > 0) s += i + 1 == n ? " or " : ", ";
+    s += std::string_view(name(c));
+    ++i;
+  }
+  return s;
+}
 
 }  // namespace fcm

@@ -229,14 +229,7 @@ constexpr bool check_solver() {
 inline constexpr std::array<std::string_view, 4> kSolverNames = {"euler", "heun", "midpoint", "rk4"};
 
 // "euler, heun, midpoint or rk4", for messages.
-inline std::string solver_names_text() {
-  std::string s;
-  for (size_t i = 0; i < kSolverNames.size(); ++i) {
-    if (i) s += i + 1 == kSolverNames.size() ? " or " : ", ";
-    s += kSolverNames[i];
-  }
-  return s;
-}
+inline std::string solver_names_text() { return choices_text(kSolverNames); }
 
 // Calls f(std::type_identity<S>{}) with S the solver named `name` over scalar T, and returns its result;
 // ConfigError naming the value and the choices otherwise.

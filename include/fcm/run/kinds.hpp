@@ -42,13 +42,7 @@ std::string to_string(Kind k) {
 // "hybrid, latent or token", for messages.
 template <NamedKind Kind>
 std::string kind_names_text() {
-  const auto& names = kind_names(Kind{});
-  std::string s;
-  for (size_t i = 0; i < names.size(); ++i) {
-    if (i) s += i + 1 == names.size() ? " or " : ", ";
-    s += names[i].second;
-  }
-  return s;
+  return choices_text(kind_names(Kind{}), [](const auto& entry) { return entry.second; });
 }
 
 template <NamedKind Kind>
