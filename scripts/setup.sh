@@ -10,6 +10,8 @@ packages=(
   # the PyTorch peer of the parity tests and side-by-side benchmarks; OpenBLAS so torch does not fall back
   # to the reference BLAS that Debian installs by default
   python3-torch python3-numpy libopenblas0-pthread
+  # the NumPy/SciPy references of the evaluation metrics (scipy.linalg.sqrtm for FID)
+  python3-scipy
   # third-party checks of our outputs: Blender imports exported BVH; headless Chromium renders the viewer
   blender chromium fonts-dejavu-core
 )

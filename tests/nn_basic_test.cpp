@@ -35,6 +35,21 @@ TEST_CASE("GELU (erf and tanh forms) and SiLU pass the gradient checker", "[nn][
   CHECK(rep.ok);
 }
 
+TEST_CASE("LeakyReLU passes the gradient checker and matches its definition", "[nn][gradcheck]") {
+  fcm::LeakyRelu<double> a(0.2);
+  auto rep = check_layer(a, random_matrix(3, 7, 5, 2.0));
+  INFO(rep);
+  CHECK(rep.ok);
+  Matrix<double> x(1, 4);
+  x << -2.0, -0.5, 0.0, 3.0;
+  const Matrix<double> y = a.forward(x);
+  CHECK(y(0, 0) == Approx(-0.4).epsilon(1e-15));
+  CHECK(y(0, 1) == Approx(-0.1).epsilon(1e-15));
+  CHECK(y(0, 2) == 0.0);
+  CHECK(y(0, 3) == 3.0);
+  CHECK(fcm::LeakyRelu<double>().negative_slope() == 0.01);  // torch's default
+}
+
 TEST_CASE("GELU forms agree with their closed forms at known points", "[nn]") {
   Matrix<double> x(1, 3);
   x << -1.0, 0.0, 2.0;

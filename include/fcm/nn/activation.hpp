@@ -91,4 +91,34 @@ class Silu {
   void visit_parameters(F&&, const std::string& = "") {}
 };
 
+struct LeakyReluConfig {
+  double negative_slope = 0.01;  // PyTorch's default; the T2M evaluator uses 0.2
+};
+
+// LeakyReLU(x) = x for x > 0, negative_slope * x otherwise (torch.nn.LeakyReLU; its gradient at 0 is the slope).
+template <class T>
+class LeakyRelu {
+ public:
+  struct Context {
+    Matrix<T> x;
+  };
+  LeakyRelu() = default;
+  explicit LeakyRelu(LeakyReluConfig cfg) : slope_(T(cfg.negative_slope)) {}
+  explicit LeakyRelu(double negative_slope) : slope_(T(negative_slope)) {}
+  Matrix<T> forward(const Matrix<T>& x, Context* ctx = nullptr) const {
+    if (ctx) ctx->x = x;
+    return (x.array() > T(0)).select(x.array(), slope_ * x.array()).matrix();
+  }
+  Matrix<T> backward(const Context& ctx, const Matrix<T>& dy) const {
+    require_shape("LeakyRelu.backward gradient", dy.rows(), dy.cols(), ctx.x.rows(), ctx.x.cols());
+    return (ctx.x.array() > T(0)).select(dy.array(), slope_ * dy.array()).matrix();
+  }
+  T negative_slope() const { return slope_; }
+  template <class F>
+  void visit_parameters(F&&, const std::string& = "") {}
+
+ private:
+  T slope_ = T(0.01);
+};
+
 }  // namespace fcm
