@@ -52,6 +52,9 @@ if(FCM_SYSTEM_PYTHON)
   add_test(NAME docs_map_anchors COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/scripts/check-map.py)
   # The ABI namespace and no leaking macros, in every header.
   add_test(NAME header_rules COMMAND ${FCM_SYSTEM_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/structure/check_headers.py)
+  # The T2M evaluator at its published size: a random finest.tar converted and loaded in C++ (87 MB, made here).
+  add_test(NAME parity_t2m_full_size
+    COMMAND ${FCM_SYSTEM_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/parity/run_t2m_full_size.py $<TARGET_FILE:fcm_tests>)
 endif()
 
 # catch_discover_tests passes each name to the executable as a test spec: '[' starts a tag and ';' splits

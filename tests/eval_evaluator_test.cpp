@@ -4,10 +4,14 @@
 #include <fcm/eval/t2m_evaluator.hpp>
 #include <fcm/testing/gradcheck.hpp>
 
+#include "parity/fixture.hpp"
 #include "support/temp_dir.hpp"
+
+#include <nlohmann/json.hpp>
 
 #include <catch2/catch.hpp>
 
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <string>
@@ -261,4 +265,113 @@ TEST_CASE("T2M evaluator directory round trip and its errors", "[eval][evaluator
   CHECK_THROWS_WITH(fcm::eval::EvaluatorVocabulary({"a", "sos", "eos"}), Contains("'unk' is missing"));
   CHECK_THROWS_WITH(fcm::eval::EvaluatorVocabulary({"unk", "sos", "eos", "sos"}), Contains("line 4: 'sos' appears twice"));
   CHECK_THROWS_WITH(T2MEvaluator<float>::load(tmp.path / "missing"), Contains("not a directory"));
+}
+
+// tests/parity/gen_t2m_evaluator.py: a checkpoint of the published finest.tar layout with random weights and
+// a random GloVe subset, converted by scripts/convert-t2m-evaluator.py; embeddings and gradients from the
+// torch reference of the original modules (tests/parity/t2m_reference.py), in float64, at T = 24 frames.
+TEST_CASE("T2M evaluator loaded from a converted torch checkpoint matches torch", "[parity][evaluator]") {
+  const fcm::parity::Fixture fx("t2m_evaluator_small");
+  const std::filesystem::path fixtures(FCM_TEST_FIXTURES_DIR);
+  nlohmann::json meta;
+  std::ifstream(fixtures / "t2m_evaluator_small" / "meta.json") >> meta;
+  const std::filesystem::path model_dir = fixtures / "t2m_evaluator_small" / meta["model_dir"].get<std::string>();
+  std::vector<std::vector<Token>> captions;
+  for (const auto& c : meta["captions"]) {
+    std::vector<Token> t;
+    for (const auto& w : c) {
+      const std::string s = w.get<std::string>();
+      t.push_back({s.substr(0, s.find('/')), s.substr(s.find('/') + 1)});
+    }
+    captions.push_back(std::move(t));
+  }
+  const Index B = meta["batch"].get<Index>(), T = 24, D = 263;
+  const Matrix<double> raw = fx.matrix("motion_raw");  // [B*T, 263] (the fixture reader flattens leading axes)
+  REQUIRE(raw.rows() == B * T);
+  const std::vector<Index> lengths = fx.integers("lengths");
+
+  auto run = [&](auto tag, double tol) {
+    using S = decltype(tag);
+    T2MEvaluator<S> e = T2MEvaluator<S>::load(model_dir);
+    CHECK(e.vocabulary().size() == 40);
+    std::vector<Matrix<S>> clips;
+    for (Index b = 0; b < B; ++b) clips.push_back(raw.middleRows(b * T, lengths[static_cast<size_t>(b)]).cast<S>());
+
+    // motion: lengths cut to multiples of 4 as Text2MotionDatasetV2 does, padded to the fixture's T
+    const auto mb = e.motion_batch(clips, T);
+    CHECK(mb.lengths == fx.integers("lengths_cut"));
+    typename T2MEvaluator<S>::MotionContext mc;
+    Rng unused(0);
+    const Matrix<S> me = e.encode_motion(mb, unused, &mc);
+    fcm::parity::Fixture::check_close("motion embedding", me.template cast<double>(), fx.matrix("motion_emb_cut"), tol);
+    fcm::zero_grad<S>(e);
+    const Matrix<S> dx = e.backward_motion(mc, fx.matrix("dmotion_emb").cast<S>());
+    // the fixture's gradient is by the normalised input [B*T, 263]; the evaluator reads the first 259
+    const Matrix<double> want_dx = fx.matrix("dmotion_normalised_cut");
+    fcm::parity::Fixture::check_close("d normalised motion", dx.template cast<double>(), want_dx.leftCols(D - 4), tol);
+    CHECK(want_dx.rightCols(4).cwiseAbs().maxCoeff() == 0.0);
+
+    // text
+    typename T2MEvaluator<S>::TextContext tc;
+    const auto tb = e.text_batch(captions);
+    CHECK(tb.pad.lengths == fx.integers("cap_lens"));
+    const Matrix<S> te = e.encode_text(tb, &tc);
+    fcm::parity::Fixture::check_close("text embedding", te.template cast<double>(), fx.matrix("text_emb"), tol);
+    e.word_vectors().trainable = false;  // GloVe vectors are fixed in the original
+    e.backward_text(tc, fx.matrix("dtext_emb").cast<S>());
+
+    for (auto& [name, p] : fcm::named_parameters<S>(e)) {
+      if (name == "word_vectors") continue;
+      const bool text = name.rfind("text_encoder.", 0) == 0;
+      const std::string key = (text ? "grad." : "grad_cut.") + name;
+      INFO(key);
+      REQUIRE(fx.has(key));
+      fcm::parity::Fixture::check_close(key, p->grad.template cast<double>(), fx.parameter(key), tol);
+    }
+  };
+  SECTION("double") { run(double{}, 1e-10); }
+  SECTION("float") { run(float{}, 2e-4); }
+}
+
+// Hidden: run by ctest's parity_t2m_full_size (tests/parity/run_t2m_full_size.py), which writes a full-size
+// (published dimensions, ~21.7 M parameters) random checkpoint of the finest.tar layout, converts it, and
+// points FCM_T2M_FULL_SIZE_DIR at the result; 87 MB, so generated at test time and never committed.
+TEST_CASE("T2M evaluator at the published size: converted checkpoint matches torch", "[.t2m-full-size]") {
+  const char* env = std::getenv("FCM_T2M_FULL_SIZE_DIR");
+  REQUIRE(env != nullptr);
+  const std::filesystem::path dir(env);
+  nlohmann::json want;
+  std::ifstream(dir / "expected.json") >> want;
+  T2MEvaluator<float> e = T2MEvaluator<float>::load(dir / want["model_dir"].get<std::string>());
+  CHECK(e.config().motion_hidden == 1024);
+  CHECK(e.config().coemb == 512);
+  CHECK(fcm::parameter_count<float>(e) > 21'000'000);
+  const fcm::NpyArray<double> raw = fcm::load_npy<double>(dir / want["motions"].get<std::string>());
+  REQUIRE(raw.shape.size() == 3);
+  const Index T = raw.shape[1], D = raw.shape[2];
+  std::vector<Matrix<float>> clips;
+  std::vector<std::vector<Token>> captions;
+  for (size_t b = 0; b < want["lengths"].size(); ++b) {
+    const Index len = want["lengths"][b].get<Index>();
+    Matrix<float> m(len, D);
+    for (Index t = 0; t < len; ++t)
+      for (Index d = 0; d < D; ++d) m(t, d) = static_cast<float>(raw.data[static_cast<size_t>((static_cast<Index>(b) * T + t) * D + d)]);
+    clips.push_back(std::move(m));
+    std::vector<Token> toks;
+    for (const auto& w : want["captions"][b]) {
+      const std::string s = w.get<std::string>();
+      toks.push_back({s.substr(0, s.find('/')), s.substr(s.find('/') + 1)});
+    }
+    captions.push_back(std::move(toks));
+  }
+  auto as_matrix = [](const nlohmann::json& rows) {
+    Matrix<double> m(static_cast<Index>(rows.size()), static_cast<Index>(rows[0].size()));
+    for (Index i = 0; i < m.rows(); ++i)
+      for (Index j = 0; j < m.cols(); ++j) m(i, j) = rows[static_cast<size_t>(i)][static_cast<size_t>(j)].get<double>();
+    return m;
+  };
+  const Matrix<float> me = e.encode_motion(clips), te = e.encode_text(captions);
+  CHECK(me.cols() == 512);
+  fcm::parity::Fixture::check_close("motion embedding", me.cast<double>(), as_matrix(want["motion_embeddings"]), 1e-4);
+  fcm::parity::Fixture::check_close("text embedding", te.cast<double>(), as_matrix(want["text_embeddings"]), 1e-4);
 }

@@ -484,10 +484,11 @@ class T2MEvaluator {
 
   // Raw (unnormalised) features [T_i, dim_pose] -> the encoder's input: normalised with the evaluator's
   // statistics, contacts dropped, each length cut to a multiple of unit_length (the original's
-  // Text2MotionDatasetV2), zero-padded to max(max_motion_length, longest). A clip shorter than one unit is an
-  // error naming it (index and length).
+  // Text2MotionDatasetV2), zero-padded to max(max_motion_length, longest) frames, or to `time` when given (a
+  // reference computed at another padding; see the module comment for why it matters). A clip shorter than
+  // one unit is an error naming it (index and length).
   template <class M>
-  EvaluatorMotionBatch<T> motion_batch(const std::vector<M>& raw) const {
+  EvaluatorMotionBatch<T> motion_batch(const std::vector<M>& raw, Index time = -1) const {
     EvaluatorMotionBatch<T> out;
     out.batch = static_cast<Index>(raw.size());
     Index longest = 0;
@@ -502,7 +503,10 @@ class T2MEvaluator {
       out.lengths.push_back(len);
       longest = std::max(longest, len);
     }
-    out.time = std::max(cfg_.max_motion_length, longest);
+    out.time = time < 0 ? std::max(cfg_.max_motion_length, longest) : time;
+    if (out.time < longest || out.time % cfg_.unit_length != 0)
+      throw ShapeError("T2MEvaluator: motion padding " + std::to_string(out.time) + " must be a multiple of " +
+                       std::to_string(cfg_.unit_length) + " and >= the longest motion (" + std::to_string(longest) + ")");
     const Index F = cfg_.motion_features();
     out.x = Matrix<T>::Zero(out.batch * out.time, F);
     for (Index b = 0; b < out.batch; ++b)
