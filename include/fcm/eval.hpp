@@ -3,5 +3,7 @@
 // hand, walking direction).
 #pragma once
 
+#include "fcm/eval/metrics.hpp"
 #include "fcm/eval/prompts.hpp"
 #include "fcm/eval/reconstruction.hpp"
+#include "fcm/eval/t2m_evaluator.hpp"
