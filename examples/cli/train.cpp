@@ -7,6 +7,13 @@
 // continues stage N bit-exactly from its checkpoint. Stage 3 trains the text encoder and the flow head
 // (config "flow") on OUT's frozen stage 2 model (stage 1 if there is none) into OUT/stage3, logging the
 // held-out flow loss of the test takes.
+//
+// DIR may instead be a HumanML3D-format root (new_joint_vecs/, texts/, train.txt, ...; recognised by
+// new_joint_vecs/ or train.txt; e.g. written by `flowcomotion prepare-dataset`): its train split is read with
+// fcm::data::HumanML3DDataset (entries of 40 <= length < 200 frames; the number of filtered files is printed),
+// its Mean.npy / Std.npy are copied into OUT (computed from the training entries when the root has none), and
+// stage 3 reads the captions of its texts/ files and logs the held-out loss of val.txt (test.txt when val.txt
+// is absent or empty). The Bandai path is unchanged.
 #include "common.hpp"
 
 #if defined(__GLIBC__)
@@ -15,6 +22,9 @@
 
 #include "fcm/data/bandai.hpp"
 #include "fcm/data/cache.hpp"
+#include "fcm/data/clip_features.hpp"
+#include "fcm/data/humanml3d.hpp"
+#include "fcm/data/prepare.hpp"
 #include "fcm/io/atomic_file.hpp"
 #include "fcm/io/npy.hpp"
 #include "fcm/motion/features.hpp"
@@ -26,6 +36,7 @@
 #include <algorithm>
 #include <cmath>
 #include <fstream>
+#include <type_traits>
 #include <iostream>
 
 namespace fcm_cli {
@@ -43,24 +54,59 @@ struct TrainArgs {
   bool resume = false;
 };
 
-// Mean and std of every feature dimension over all frames of the dataset (how HumanML3D's Mean.npy / Std.npy
-// are made), the std floored so a constant dimension does not divide by 0.
-void write_statistics(const fs::path& out, const BandaiDataset& ds) {
-  const Index D = motion::kFeatureDim;
-  Eigen::RowVectorXd sum = Eigen::RowVectorXd::Zero(D), sq = Eigen::RowVectorXd::Zero(D);
-  double n = 0;
-  for (size_t i = 0; i < ds.size(); ++i) {
-    const Matrix<double> m = ds.motion(i).cast<double>();
-    sum += m.colwise().sum();
-    sq += m.array().square().matrix().colwise().sum();
-    n += static_cast<double>(m.rows());
+// A HumanML3D root's split (at most max_clips entries, in the dataset's order) as a Batcher source, with the
+// caption(i, v) that stage 3's vocabulary reads. The dataset must outlive it.
+class HumanML3DSource {
+ public:
+  HumanML3DSource(const fcm::data::HumanML3DDataset& ds, Index max_clips) : ds_(ds) {
+    const size_t n = max_clips > 0 ? std::min(ds.size(), static_cast<size_t>(max_clips)) : ds.size();
+    for (size_t i = 0; i < n; ++i) index_.push_back(i);
   }
-  const Eigen::RowVectorXd mean = sum / n;
-  Eigen::RowVectorXd var = sq / n - mean.array().square().matrix();
+  size_t size() const { return index_.size(); }
+  Index dim() const { return ds_.dim(); }
+  Index length(size_t i) const { return ds_.length(index_.at(i)); }
+  Matrix<float> motion(size_t i) const { return ds_.motion(index_.at(i)); }
+  const std::string& id(size_t i) const { return ds_.id(index_.at(i)); }
+  const fcm::data::Caption& pick_caption(size_t i, fcm::Rng& rng) const { return ds_.pick_caption(index_.at(i), rng); }
+  // Every caption of every entry, in order (stage 3's vocabulary).
+  std::vector<std::string> all_captions() const {
+    std::vector<std::string> out;
+    for (size_t i : index_)
+      for (const auto& c : ds_.entry(i).captions) out.push_back(c.text);
+    return out;
+  }
+
+ private:
+  const fcm::data::HumanML3DDataset& ds_;
+  std::vector<size_t> index_;
+};
+
+// The split of a HumanML3D root, printing how many listed files the length filter (or a caption-less
+// segment cut) left out.
+fcm::data::HumanML3DDataset load_humanml3d_split(const fs::path& root, const std::string& split) {
+  fcm::data::HumanML3DConfig hc;
+  hc.lazy = true;  // the real HumanML3D is several GB of features: read each sample when it is drawn
+  fcm::data::check_humanml3d_split_widths(root, split, hc);
+  fcm::data::HumanML3DDataset ds(root, split, hc);
+  const size_t listed = fcm::data::read_split_file(root / (split + ".txt")).size();
+  std::cerr << "flowcomotion: " << split << ".txt: " << ds.size() << " entries from " << ds.file_count() << " of " << listed
+            << " listed files; filtered " << (listed - ds.file_count()) << " (length outside [" << hc.min_length << ", "
+            << hc.max_length << ") frames)" << std::endl;
+  return ds;
+}
+
+// Mean and std of every feature dimension over all frames of the dataset (how HumanML3D's Mean.npy / Std.npy
+// are made; fcm::data::FeatureStatistics), the std floored so a constant dimension does not divide by 0.
+template <class DS>
+void write_statistics(const fs::path& out, const DS& ds) {
+  const Index D = motion::kFeatureDim;
+  fcm::data::FeatureStatistics stats(D);
+  for (size_t i = 0; i < ds.size(); ++i) stats.add(ds.motion(i));
+  const fcm::RowVector<double> mean = stats.mean(), sd = stats.stddev();
   Matrix<float> mf(1, D), sf(1, D);
   for (Index d = 0; d < D; ++d) {
     mf(0, d) = static_cast<float>(mean(d));
-    sf(0, d) = static_cast<float>(std::max(std::sqrt(std::max(var(d), 0.0)), 1e-3));
+    sf(0, d) = static_cast<float>(std::max(sd(d), 1e-3));
   }
   fcm::save_npy((out / "Mean.npy").string(), mf, {D});
   fcm::save_npy((out / "Std.npy").string(), sf, {D});
@@ -74,23 +120,38 @@ std::ofstream open_log(const fs::path& stage_dir, bool resume) {
   return csv;
 }
 
+// The run's statistics for a HumanML3D root: the root's own Mean.npy / Std.npy, else those of the entries.
+template <class DS>
+void write_humanml3d_statistics(const fs::path& out, const fs::path& root, const DS& ds) {
+  if (fs::is_regular_file(root / "Mean.npy") && fs::is_regular_file(root / "Std.npy")) {
+    motion::Normalizer::load(root / "Mean.npy", root / "Std.npy");  // checked before it is copied
+    for (const char* f : {"Mean.npy", "Std.npy"}) fcm::write_file_atomically(out / f, fcm::read_file_bytes(root / f));
+  } else {
+    std::cerr << "flowcomotion: " << root.string() << " has no Mean.npy / Std.npy: computing them from the training entries" << std::endl;
+    write_statistics(out, ds);
+  }
+}
+
 // Stages 1 and 2.
-template <class R>
-void train_with(const tr::TrainConfig& cfg, const TrainArgs& a, const BandaiDataset& ds) {
+template <class R, class DS>
+void train_with(const tr::TrainConfig& cfg, const TrainArgs& a, const DS& ds) {
   const fs::path out = a.out, stage_dir = out / ("stage" + std::to_string(a.stage));
-  if (a.stage == 1 && !a.resume) write_statistics(out, ds);
+  if (a.stage == 1 && !a.resume) {
+    if constexpr (std::is_same_v<DS, BandaiDataset>) write_statistics(out, ds);
+    else write_humanml3d_statistics(out, a.data, ds);
+  }
   const motion::Normalizer norm = run_normalizer(out, cfg.data.feat_bias);
   fcm::data::BatchConfig bc;
   bc.batch_size = cfg.data.batch_size;
   bc.bucket_width = cfg.data.bucket_width;
   bc.crop.max_length = cfg.data.max_length;
   bc.seed = fcm::data::seed_of(cfg.seed, static_cast<std::uint64_t>(a.stage));
-  const fcm::data::Batcher<BandaiDataset> batcher(ds, bc, &norm);
+  const fcm::data::Batcher<DS> batcher(ds, bc, &norm);
   const fcm::KinematicLoss<float> loss(a.stage == 1 ? cfg.loss.stage1 : cfg.loss.stage2, norm);
   tr::Autoencoder<R> model(cfg.model);
   fcm::initialize<float>(model, cfg.seed);
   if (a.stage == 2 && !a.resume) fcm::load_module<float>(out / "stage1" / "model.safetensors", model);
-  tr::Trainer<R, BandaiDataset> trainer(cfg, a.stage, model, batcher, loss);
+  tr::Trainer<R, DS> trainer(cfg, a.stage, model, batcher, loss);
   if (a.resume) trainer.load(stage_dir);
   fs::create_directories(stage_dir);
   std::ofstream csv = open_log(stage_dir, a.resume);
@@ -111,21 +172,27 @@ void keep_freed_memory() {
 
 // Stage 3: the learned text encoder and the flow head on the frozen stage 2 (or stage 1) model of OUT,
 // trained on the training split, with the held-out flow loss of the test split in the log.
-template <class Block>
+template <class Block, class DS>
 void train_flow_with(const tr::TrainConfig& cfg, const TrainArgs& a, const tr::LatentEncoder<float>& encode,
-                     const BandaiDataset& train_ds, const BandaiDataset& test_ds, const motion::Normalizer& norm) {
+                     const DS& train_ds, const DS& test_ds, const motion::Normalizer& norm) {
   const fs::path stage_dir = fs::path(a.out) / "stage3";
   fcm::data::BatchConfig bc;
   bc.batch_size = cfg.flow.batch_size;
   bc.bucket_width = cfg.data.bucket_width;
   bc.crop.max_length = cfg.flow.max_length;
   bc.seed = fcm::data::seed_of(cfg.seed, 3);
-  const fcm::data::Batcher<BandaiDataset> batcher(train_ds, bc, &norm);
+  const fcm::data::Batcher<DS> batcher(train_ds, bc, &norm);
   fcm::data::BatchConfig hc = bc;
   hc.seed = fcm::data::seed_of(cfg.seed, 0x74657374ULL);
-  const fcm::data::Batcher<BandaiDataset> heldout(test_ds, hc, &norm);
+  const fcm::data::Batcher<DS> heldout(test_ds, hc, &norm);
+  // The captions the vocabulary is built from: 16 generated variants per Bandai clip, every caption of a
+  // HumanML3D entry (the text the batches feed the text encoder, Batch::captions, either way).
+  const auto captions = [&] {
+    if constexpr (std::is_same_v<DS, BandaiDataset>) return tr::all_captions(train_ds, 16);
+    else return train_ds.all_captions();
+  };
   const fcm::text::Vocabulary vocab = a.resume ? fcm::text::Vocabulary::load(stage_dir / "vocabulary.json")
-                                               : tr::build_vocabulary(tr::all_captions(train_ds, 16), cfg.flow);
+                                               : tr::build_vocabulary(captions(), cfg.flow);
   tr::FlowHead<Block> head(vocab, cfg.flow, cfg.model.z_dim());
   fcm::initialize<float>(head, fcm::data::seed_of(cfg.seed, 3));
   if (!a.resume) {
@@ -133,7 +200,7 @@ void train_flow_with(const tr::TrainConfig& cfg, const TrainArgs& a, const tr::L
     const auto [mean, sd] = tr::latent_statistics<float>(encode, cfg.model.z_dim(), batcher);
     head.set_latent_statistics(mean, sd);
   }
-  tr::FlowTrainer<Block, BandaiDataset> trainer(cfg, encode, head, batcher, &heldout);
+  tr::FlowTrainer<Block, DS> trainer(cfg, encode, head, batcher, &heldout);
   if (a.resume) trainer.load(stage_dir);
   fs::create_directories(stage_dir);
   if (!a.resume) fcm::write_file_atomically(stage_dir / "config.json", tr::to_json(cfg).dump(2) + "\n");
@@ -143,18 +210,17 @@ void train_flow_with(const tr::TrainConfig& cfg, const TrainArgs& a, const tr::L
   trainer.run(cfg.flow.optim.steps, stage_dir);
 }
 
-template <class R>
-void train_stage3_with(const tr::TrainConfig& cfg, const TrainArgs& a, const BandaiDataset& train_ds,
-                       const BandaiDataset& test_ds) {
+template <class R, class DS>
+void train_stage3_with(const tr::TrainConfig& cfg, const TrainArgs& a, const DS& train_ds, const DS& test_ds) {
   const fs::path out = a.out;
   const motion::Normalizer norm = run_normalizer(out, cfg.data.feat_bias);
   tr::Autoencoder<R> rep(cfg.model);
   fcm::load_module<float>(run_model_file(out, "--out"), rep);
   const tr::LatentEncoder<float> encode = tr::frozen_encoder(rep);
   if (cfg.flow.block == tr::FlowBlockKind::Orbit)
-    train_flow_with<fcm::OrbitBlock<float>>(cfg, a, encode, train_ds, test_ds, norm);
+    train_flow_with<fcm::OrbitBlock<float>, DS>(cfg, a, encode, train_ds, test_ds, norm);
   else
-    train_flow_with<fcm::NovaBlock<float>>(cfg, a, encode, train_ds, test_ds, norm);
+    train_flow_with<fcm::NovaBlock<float>, DS>(cfg, a, encode, train_ds, test_ds, norm);
 }
 
 // The run's earlier stages must have trained the model (and, resuming stage 3, the flow head) this
@@ -197,12 +263,38 @@ std::vector<fcm::data::BandaiClip> split_clips(const tr::TrainConfig& cfg, const
   return clips;
 }
 
+// Training on a HumanML3D-format root (module comment).
+void run_train_humanml3d(const tr::TrainConfig& cfg, const TrainArgs& a) {
+  const fs::path out = a.out, root = a.data;
+  const fcm::data::HumanML3DDataset train_set = load_humanml3d_split(root, "train");
+  const HumanML3DSource ds(train_set, cfg.data.max_clips);
+  if (ds.size() == 0) throw fcm::FormatError("--data " + a.data + ": no training entries in " + (root / "train.txt").string());
+  std::optional<fcm::data::HumanML3DDataset> held_set;
+  std::optional<HumanML3DSource> test_ds;
+  if (a.stage == 3) {
+    const bool has_val = fs::is_regular_file(root / "val.txt") && !fcm::data::read_split_file(root / "val.txt").empty();
+    held_set.emplace(load_humanml3d_split(root, has_val ? "val" : "test"));
+    test_ds.emplace(*held_set, cfg.data.max_clips);
+    if (test_ds->size() == 0) throw fcm::FormatError("--data " + a.data + ": no held-out entries in " + (has_val ? "val.txt" : "test.txt"));
+  }
+  fs::create_directories(out);
+  if (a.stage == 1 && !a.resume) fcm::write_file_atomically(out / "config.json", tr::to_json(cfg).dump(2) + "\n");
+  std::cerr << "flowcomotion: training on " << ds.size() << " HumanML3D entries" << std::endl;
+  fcm::run::visit_representation<float>(cfg.representation, [&]<class R>(std::type_identity<R>) {
+    if (a.stage == 3)
+      train_stage3_with<R, HumanML3DSource>(cfg, a, ds, *test_ds);
+    else
+      train_with<R, HumanML3DSource>(cfg, a, ds);
+  });
+}
+
 void run_train(const TrainArgs& a) {
   keep_freed_memory();
   const tr::TrainConfig cfg = tr::load_config(a.config);
   const fs::path out = a.out;
   if (!fs::is_directory(a.data)) throw UsageError("--data " + a.data + ": not a directory");
   check_run_directory(cfg, a);
+  if (fcm::data::is_humanml3d_root(a.data)) return run_train_humanml3d(cfg, a);
   const std::vector<fcm::data::BandaiClip> clips = split_clips(cfg, a, fcm::data::Split::train, "training");
   fs::create_directories(out);
   if (a.stage == 1 && !a.resume) fcm::write_file_atomically(out / "config.json", tr::to_json(cfg).dump(2) + "\n");
@@ -219,9 +311,9 @@ void run_train(const TrainArgs& a) {
   }
   fcm::run::visit_representation<float>(cfg.representation, [&]<class R>(std::type_identity<R>) {
     if (a.stage == 3)
-      train_stage3_with<R>(cfg, a, ds, *test_ds);
+      train_stage3_with<R, BandaiDataset>(cfg, a, ds, *test_ds);
     else
-      train_with<R>(cfg, a, ds);
+      train_with<R, BandaiDataset>(cfg, a, ds);
   });
 }
 
@@ -230,7 +322,7 @@ void run_train(const TrainArgs& a) {
 void add_train(CLI::App& app) {
   auto a = std::make_shared<TrainArgs>();
   CLI::App* cmd =
-      app.add_subcommand("train", "train stage 1, 2 (representation) or 3 (flow head) on a Bandai-Namco data root");
+      app.add_subcommand("train", "train stage 1, 2 (representation) or 3 (flow head) on a Bandai-Namco or HumanML3D-format data root");
   cmd->add_option("--stage", a->stage,
                   "1: encoder, representation and decoder; 2: decoder fine-tuning; 3: text encoder and flow head "
                   "on the frozen representation")
@@ -238,6 +330,7 @@ void add_train(CLI::App& app) {
       ->check(CLI::IsMember({1, 2, 3}));
   cmd->add_option("--config", a->config, "JSON training configuration (see configs/tiny.json)")->required();
   add_data_option(*cmd, a->data);
+  cmd->get_option("--data")->description("data root: a Bandai-Namco root (dataset-1/, dataset-2/) or a HumanML3D-format folder (new_joint_vecs/, train.txt)");
   cmd->add_option("--out", a->out, "run directory (config, statistics, cache, checkpoints, logs)")->required();
   cmd->add_flag("--resume", a->resume, "continue the stage from its checkpoint in OUT");
   cmd->callback([a] { run_train(*a); });

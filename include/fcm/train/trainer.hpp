@@ -22,6 +22,7 @@
 #include "fcm/core/error.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
+#include "fcm/data/clip_features.hpp"
 #include "fcm/data/hash.hpp"
 #include "fcm/data/humanml3d.hpp"
 #include "fcm/io/checkpoint.hpp"
@@ -306,15 +307,10 @@ inline std::string csv_row(const StepRecord& r) {
   return o.str();
 }
 
-// A Bandai-Namco BVH -> HumanML3D features [T - 1, 263] (not normalised): the bandai import preset at 20 fps,
-// HumanML3D's processing with the clip's own first pose as the uniform skeleton (as `flowcomotion convert
-// --to features` does by default; the corpus has no shared reference skeleton file).
+// A Bandai-Namco BVH -> HumanML3D features [T - 1, 263] (not normalised): data::bvh_clip_features with the
+// bandai import preset (fcm/data/clip_features.hpp, shared with the dataset writer fcm/data/prepare.hpp).
 inline Matrix<float> bandai_clip_features(const std::filesystem::path& bvh) {
-  const motion::ImportedMotion m = motion::read_bvh_smpl22(bvh, motion::bandai_joint_map());
-  if (m.joints.rows() < 2) throw FormatError(bvh.string() + ": needs at least 2 frames for features");
-  Matrix<double> target(motion::kNumJoints, 3);
-  for (int j = 0; j < motion::kNumJoints; ++j) target.row(j) = m.joints.row(0).segment(3 * j, 3);
-  return motion::joints_to_features(m.joints, target).cast<float>();
+  return data::bvh_clip_features(bvh, motion::bandai_joint_map());
 }
 
 // The parameters one optimiser step updates: the autoencoder's, and the distiller's under "distill." (its
