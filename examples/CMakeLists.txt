@@ -1,18 +1,19 @@
-# The flowcomotion command-line tool (convert, view, train, reconstruct, evaluate, generate, check-prompts),
+# The flowcomotion command-line tool (convert, view, train, reconstruct, evaluate, generate, check-prompts,
+# prepare-dataset, train-evaluator, evaluate-generation),
 # the two library examples, and their end-to-end tests.
 find_package(CLI11 2.1 REQUIRED CONFIG)
 
 # One source file per command (cli/main.cpp lists them); what they share is in cli/common.{hpp,cpp}.
 add_executable(flowcomotion cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
-  cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp)
+  cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp cli/prepare_dataset.cpp cli/evaluation.cpp)
 target_link_libraries(flowcomotion PRIVATE fcm::fcm fcm_build_flags CLI11::CLI11)
 # Compiled as two unity translation units, one per core: each command file alone re-parses CLI11, Eigen and
 # most of fcm, which made ten separate files cost ~4x the compile time of one. The files stay separate to read.
 set_target_properties(flowcomotion PROPERTIES UNITY_BUILD ON UNITY_BUILD_MODE GROUP)
 set_source_files_properties(cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
-  PROPERTIES UNITY_GROUP tool_a)
+  cli/evaluation.cpp PROPERTIES UNITY_GROUP tool_a)
 set_source_files_properties(cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp
-  PROPERTIES UNITY_GROUP tool_b)
+  cli/prepare_dataset.cpp PROPERTIES UNITY_GROUP tool_b)
 target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_VERSION="${PROJECT_VERSION}"
   FCM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/flowcomotion-small")
 install(TARGETS flowcomotion RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
@@ -53,4 +54,14 @@ if(FCM_BUILD_TESTS)
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/generate_test.py
       --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
   set_tests_properties(cli_train_reconstruct cli_generate PROPERTIES TIMEOUT 300)
+  # prepare-dataset (generic preset) on a few real clips, training stage 1 on its output, and the error paths.
+  add_test(NAME cli_prepare_dataset
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/test_prepare_dataset.py
+      --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
+  set_tests_properties(cli_prepare_dataset PROPERTIES TIMEOUT 300)
+  # train-evaluator and evaluate-generation end to end (a tiny evaluator, the bundled model), and the error paths.
+  add_test(NAME cli_evaluate_generation
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/test_evaluate_generation.py
+      --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
+  set_tests_properties(cli_evaluate_generation PROPERTIES TIMEOUT 600)
 endif()

@@ -2,6 +2,7 @@
 // input's token rules, the motion input's normalisation and padding, and the directory round trip.
 #include <fcm/core.hpp>
 #include <fcm/eval/t2m_evaluator.hpp>
+#include <fcm/train/evaluator.hpp>
 #include <fcm/testing/gradcheck.hpp>
 
 #include "parity/fixture.hpp"
@@ -12,6 +13,7 @@
 #include <catch2/catch.hpp>
 
 #include <cstdlib>
+#include <cmath>
 #include <filesystem>
 #include <fstream>
 #include <string>
@@ -374,4 +376,166 @@ TEST_CASE("T2M evaluator at the published size: converted checkpoint matches tor
   CHECK(me.cols() == 512);
   fcm::parity::Fixture::check_close("motion embedding", me.cast<double>(), as_matrix(want["motion_embeddings"]), 1e-4);
   fcm::parity::Fixture::check_close("text embedding", te.cast<double>(), as_matrix(want["text_embeddings"]), 1e-4);
+}
+
+// ---- training (include/fcm/train/evaluator.hpp) ------------------------------------------------------------
+
+TEST_CASE("Contrastive loss: the original's value and gradients checked by finite differences", "[eval][evaluator][gradcheck]") {
+  const Matrix<double> t = random_matrix(5, 4, 31, 2.0), m = random_matrix(5, 4, 32, 2.0);
+  for (double margin : {10.0, 3.0}) {  // 3: some negatives are beyond the margin and contribute nothing
+    const auto r = fcm::train::contrastive_loss(t, m, 2, margin);
+    double pos = 0, neg = 0;
+    for (Index b = 0; b < 5; ++b) {
+      const double dp = ((t.row(b) - m.row(b)).array() + 1e-6).matrix().norm();
+      const double dn = ((t.row(b) - m.row((b + 2) % 5)).array() + 1e-6).matrix().norm();
+      pos += dp * dp / 5;
+      neg += std::pow(std::max(margin - dn, 0.0), 2) / 5;
+    }
+    CHECK(r.pos == Approx(pos).epsilon(1e-13));
+    CHECK(r.neg == Approx(neg).epsilon(1e-13));
+    CHECK(r.loss == Approx(pos + neg).epsilon(1e-13));
+    const double h = 1e-6;
+    for (int which = 0; which < 2; ++which)
+      for (Index i = 0; i < 20; ++i) {
+        Matrix<double> tp = t, tm = t, mp = m, mm = m;
+        (which == 0 ? tp : mp).data()[i] += h;
+        (which == 0 ? tm : mm).data()[i] -= h;
+        const double num = (fcm::train::contrastive_loss(tp, mp, 2, margin).loss -
+                            fcm::train::contrastive_loss(tm, mm, 2, margin).loss) / (2 * h);
+        const double ana = (which == 0 ? r.d_text : r.d_motion).data()[i];
+        CHECK(ana == Approx(num).margin(1e-7));
+      }
+  }
+  CHECK_THROWS_WITH(fcm::train::contrastive_loss(t, m, 0, 10.0), Contains("shift must be in [1, B-1]"));
+}
+
+namespace {
+
+// A HumanML3D-format folder of `n` clips in two kinds: "walk" clips are +1 in every feature, "wave" clips -1
+// (plus noise), each with its own caption, so a trained evaluator can tell them apart.
+void write_two_kind_dataset(const std::filesystem::path& root, int n) {
+  namespace fs = std::filesystem;
+  fs::create_directories(root / "new_joint_vecs");
+  fs::create_directories(root / "texts");
+  std::ofstream train(root / "train.txt"), test(root / "test.txt");
+  Rng rng(3);
+  for (int i = 0; i < n; ++i) {
+    const bool walk = i % 2 == 0;
+    const Index T = 44 + 4 * (i % 5);
+    Matrix<float> f(T, 263);
+    for (Index k = 0; k < f.size(); ++k) f.data()[k] = static_cast<float>((walk ? 1.0 : -1.0) + 0.3 * rng.normal());
+    const std::string id = "clip" + std::to_string(i);
+    fcm::save_npy(root / "new_joint_vecs" / (id + ".npy"), f.data(), {T, 263});
+    std::ofstream(root / "texts" / (id + ".txt"))
+        << (walk ? "a person walks#a/DET person/NOUN walk/VERB#0.0#0.0\n" : "someone waves a hand#someone/PRON wave/VERB a/DET hand/NOUN#0.0#0.0\n");
+    (i < n * 3 / 4 ? train : test) << id << "\n";
+  }
+  const std::vector<float> mean(263, 0.0f), stddev(263, 1.0f);
+  fcm::save_npy(root / "Mean.npy", mean.data(), {263});
+  fcm::save_npy(root / "Std.npy", stddev.data(), {263});
+}
+
+fcm::train::EvaluatorTrainConfig tiny_evaluator_config() {
+  fcm::train::EvaluatorTrainConfig c;
+  c.model.movement_hidden = 8;
+  c.model.movement_latent = 8;
+  c.model.motion_hidden = 6;
+  c.model.text_hidden = 6;
+  c.model.coemb = 4;
+  c.model.word_dim = 5;
+  c.batch_size = 8;
+  c.margin = 3.0;  // the scale of a 4-wide embedding; the published 10 suits 512
+  c.optim.lr = 1e-2;
+  c.optim.min_lr = 1e-2;
+  c.optim.clip = 0.0;
+  c.optim.steps = 60;
+  c.log.every = 1000;
+  c.log.checkpoint_every = 0;
+  return c;
+}
+
+}  // namespace
+
+TEST_CASE("Evaluator training learns to match captions and motions, and resumes bit-exactly", "[eval][evaluator][train]") {
+  fcm::test::TempDir tmp("fcm-evaluator-train");
+  write_two_kind_dataset(tmp.path / "hml", 32);
+  fcm::data::HumanML3DConfig hc;
+  const fcm::data::HumanML3DDataset train(tmp.path / "hml", "train", hc), test(tmp.path / "hml", "test", hc);
+  REQUIRE(train.size() == 24);
+  const auto cfg = tiny_evaluator_config();
+  const fcm::motion::Normalizer stats = fcm::motion::Normalizer::load(tmp.path / "hml" / "Mean.npy", tmp.path / "hml" / "Std.npy");
+  const fcm::eval::EvaluatorVocabulary vocab = fcm::train::evaluator_vocabulary(train, 1);
+  CHECK(vocab.words() == std::vector<std::string>{"unk", "sos", "eos", "a", "hand", "person", "someone", "walk", "wave"});
+  fcm::data::BatchConfig bc;
+  bc.batch_size = cfg.batch_size;
+  bc.drop_last = true;
+  bc.pad_to_max = true;
+  bc.seed = 5;
+  const fcm::data::Batcher<fcm::data::HumanML3DDataset> batcher(train, bc, &stats);
+
+  auto make = [&] {
+    T2MEvaluator<double> e(cfg.model, vocab, stats.mean(), stats.stddev());
+    fcm::initialize<double>(e, 9);
+    return e;
+  };
+  auto matched_minus_shifted = [&](T2MEvaluator<double>& e) {
+    // mean distance of matched pairs minus that of mismatched ones, on the held-out clips
+    std::vector<Matrix<double>> motions;
+    std::vector<std::vector<Token>> caps;
+    for (size_t i = 0; i < test.size(); ++i) {
+      motions.push_back(test.motion(i).cast<double>());
+      caps.push_back(test.entry(i).captions.front().tokens);
+    }
+    const Matrix<double> tm = e.encode_text(caps), mm = e.encode_motion(motions);
+    double matched = 0, shifted = 0;
+    const Index n = tm.rows();
+    for (Index i = 0; i < n; ++i) {
+      matched += (tm.row(i) - mm.row(i)).norm() / static_cast<double>(n);
+      shifted += (tm.row(i) - mm.row((i + 1) % n)).norm() / static_cast<double>(n);  // the other kind
+    }
+    return matched - shifted;
+  };
+
+  T2MEvaluator<double> e = make();
+  const double before = matched_minus_shifted(e);
+  fcm::train::EvaluatorTrainer<double> trainer(cfg, e, batcher);
+  const auto first = trainer.train_step();
+  trainer.run(cfg.optim.steps);
+  e.set_training(false);
+  const double after = matched_minus_shifted(e);
+  INFO("matched - shifted distance before " << before << ", after " << after << "; first loss " << first.loss);
+  CHECK(after < before - 0.5);
+
+  // 20 steps, a checkpoint, a fresh trainer resuming it for 40 more: the same parameters as 60 in one go
+  T2MEvaluator<double> a = make(), b = make();
+  fcm::train::EvaluatorTrainer<double> ta(cfg, a, batcher);
+  ta.run(20, tmp.path / "ckpt");
+  fcm::train::EvaluatorTrainer<double> tb(cfg, b, batcher);
+  tb.load(tmp.path / "ckpt");
+  CHECK(tb.step() == 20);
+  tb.run(60);
+  for (auto& [name, p] : fcm::named_parameters<double>(b)) {
+    bool same = false;
+    for (auto& [name2, q] : fcm::named_parameters<double>(e))
+      if (name2 == name) same = (p->value.array() == q->value.array()).all();
+    INFO(name);
+    CHECK(same);
+  }
+}
+
+TEST_CASE("Evaluator training config: the paper's defaults, unknown keys refused", "[eval][evaluator][config]") {
+  const auto c = fcm::train::parse_evaluator_config(nlohmann::json::object(), "cfg");
+  CHECK(c.margin == 10.0);
+  CHECK(c.batch_size == 32);
+  CHECK(c.optim.lr == 1e-4);
+  CHECK(c.optim.clip == 0.5);
+  CHECK(c.model.motion_hidden == 1024);
+  const auto round = fcm::train::parse_evaluator_config(fcm::train::to_json(c), "cfg");
+  CHECK(fcm::train::to_json(round) == fcm::train::to_json(c));
+  CHECK_THROWS_WITH(fcm::train::parse_evaluator_config(nlohmann::json{{"model", {{"coemb", 0}}}}, "cfg.json"),
+                    Contains("cfg.json: model: coemb must be >= 1"));
+  CHECK_THROWS_WITH(fcm::train::parse_evaluator_config(nlohmann::json{{"margn", 3}}, "cfg.json"),
+                    Contains("unknown key 'margn'"));
+  CHECK_THROWS_WITH(fcm::train::parse_evaluator_config(nlohmann::json{{"batch_size", 1}}, "cfg.json"),
+                    Contains("batch_size must be >= 2"));
 }

@@ -4,6 +4,7 @@
 #include <fcm/io/checkpoint.hpp>
 #include <fcm/io/npy.hpp>
 #include <fcm/io/safetensors.hpp>
+#include <fcm/io/sha256.hpp>
 #include <fcm/nn/linear.hpp>
 #include <fcm/nn/mlp.hpp>
 
@@ -836,4 +837,22 @@ TEST_CASE("a failed write leaves no file at the destination and no temporary fil
     CHECK(fcm::read_safetensors(dest).tensors.at("w").values<float>() == std::vector<float>(4, 1.0f));
     CHECK(dir.entry_names() == std::vector<std::string>{"w.safetensors"});
   }
+}
+
+TEST_CASE("SHA-256 gives the FIPS 180-4 test vectors, also fed in pieces and from a file", "[io][sha256]") {
+  CHECK(fcm::sha256_hex("") == "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855");
+  CHECK(fcm::sha256_hex("abc") == "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+  const std::string two_blocks = "abcdbcdecdefdefgefghfghighijhijkijkljklmklmnlmnomnopnopq";  // 56 bytes: padding spills
+  CHECK(fcm::sha256_hex(two_blocks) == "248d6a61d20638b8e5c026930c3e6039a33ce45964ff2167f6ecedd419db06c1");
+  fcm::Sha256 s;
+  const std::string chunk(1000, 'a');
+  for (int i = 0; i < 1000; ++i) s.update(chunk);
+  CHECK(s.hex() == "cdc76e5c9914fb9281a1c7e284d73e67f1809a48a497200e046d39ccc7112cd0");
+  const auto file = std::filesystem::temp_directory_path() / ("fcm-sha256-" + std::to_string(::getpid()));
+  {
+    std::ofstream(file, std::ios::binary) << std::string(70000, 'a');  // more than one read buffer
+  }
+  CHECK(fcm::sha256_file(file) == fcm::sha256_hex(std::string(70000, 'a')));
+  std::filesystem::remove(file);
+  CHECK_THROWS_AS(fcm::sha256_file(file), fcm::IoError);
 }

@@ -6,6 +6,9 @@
 //   evaluate       evaluate.cpp       reconstruction metrics of a trained run over a Bandai split, as JSON
 //   generate       generate.cpp       motions from text with a trained run
 //   check-prompts  check_prompts.cpp  a trained run scored on kinematic prompt checks
+//   prepare-dataset prepare_dataset.cpp a HumanML3D-format dataset folder from BVH clips with captions
+//   train-evaluator evaluation.cpp    the T2M text-motion evaluator trained on a HumanML3D-format root
+//   evaluate-generation evaluation.cpp FID, R-precision, MM-Dist, Diversity, MModality of generated motions
 // What they share (motion inputs and outputs, options, run directories) is declared in common.hpp.
 //
 // Exit status: 0 success; 1 bad input data or a file that cannot be read or written; 2 bad usage (unknown
@@ -23,6 +26,12 @@
 #ifndef FCM_TOOL_VERSION
 #define FCM_TOOL_VERSION "0.1.0"
 #endif
+
+namespace fcm_cli {
+void add_prepare_dataset(CLI::App& app);  // prepare_dataset.cpp (declared here: common.hpp lists the others)
+void add_train_evaluator(CLI::App& app);      // evaluation.cpp
+void add_evaluate_generation(CLI::App& app);  // evaluation.cpp
+}  // namespace fcm_cli
 
 namespace {
 
@@ -52,7 +61,9 @@ int main(int argc, char** argv) {
       "(T, 263) (HumanML3D features). Exit status: 0 ok, 1 bad data or I/O, 2 bad usage. Outputs are written\n"
       "atomically: on failure nothing is created and an existing OUT is left as it was.");
   for (void (*add)(CLI::App&) : {fcm_cli::add_convert, fcm_cli::add_view, fcm_cli::add_train, fcm_cli::add_reconstruct,
-                                 fcm_cli::add_evaluate, fcm_cli::add_generate, fcm_cli::add_check_prompts})
+                                 fcm_cli::add_evaluate, fcm_cli::add_generate, fcm_cli::add_check_prompts,
+                                 fcm_cli::add_prepare_dataset, fcm_cli::add_train_evaluator,
+                                 fcm_cli::add_evaluate_generation})
     add(app);
   const std::vector<CLI::App*> commands = app.get_subcommands([](CLI::App*) { return true; });
 
