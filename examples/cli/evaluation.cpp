@@ -22,7 +22,7 @@
 //     distance of 10 random pairs per caption;
 //   * physical metrics of both rows on the joints: foot-skating ratio, floor penetration, jerk.
 // ROOT may also be a Bandai-Namco root: it is first prepared (as prepare-dataset --preset bandai) into a
-// cache folder beside --json, or in the system temp folder without --json.
+// cache folder in the system temp folder, one per root (its path is printed; delete it to rebuild it).
 // Output: a summary on stdout, and with --json the file {"real": {...}, "generated": {...}, ...} with each
 // metric {"mean", "ci95"}; deterministic for a fixed --seed and --threads.
 #include "common.hpp"
@@ -227,8 +227,9 @@ fs::path humanml3d_root(const EvaluateGenerationArgs& a) {
   if (!fs::is_directory(root / "dataset-2") && !fs::is_directory(root / "dataset-1"))
     throw UsageError("--data " + a.data + ": neither a HumanML3D-format root (new_joint_vecs/, train.txt) nor a "
                      "Bandai-Namco root (dataset-1/, dataset-2/)");
-  const fs::path cache = a.json.empty() ? fs::temp_directory_path() / ("fcm-bandai-humanml3d-" + std::to_string(::getuid()))
-                                        : fs::path(a.json).parent_path() / "bandai-humanml3d";
+  // One cache per data root (by its absolute path), in the system temp folder; delete it to rebuild it.
+  const std::string key = std::to_string(fcm::data::fnv1a(fs::absolute(root).lexically_normal().string()));
+  const fs::path cache = fs::temp_directory_path() / ("fcm-humanml3d-" + std::to_string(::getuid()) + "-" + key);
   if (!fcm::data::is_humanml3d_root(cache)) {
     std::cerr << "flowcomotion: preparing " << root.string() << " as a HumanML3D-format folder in " << cache.string()
               << std::endl;
