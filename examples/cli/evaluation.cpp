@@ -109,9 +109,16 @@ void run_train_evaluator(const TrainEvaluatorArgs& a) {
     throw UsageError("--resume: no checkpoint in " + ckpt.string());
 
   HumanML3DDataset train = open_split(root, "train", false);
-  const std::string heldout_split = fs::exists(root / "val.txt") ? "val" : "test";
+  // Held-out retrieval is reported from val.txt, or test.txt when val lists nothing; without either, none.
+  std::string heldout_split;
+  for (const char* s : {"val", "test"})
+    if (heldout_split.empty() && fs::exists(root / (std::string(s) + ".txt")) &&
+        !fcm::data::read_split_file(root / (std::string(s) + ".txt")).empty())
+      heldout_split = s;
   std::optional<HumanML3DDataset> heldout;
-  if (fs::exists(root / (heldout_split + ".txt"))) heldout.emplace(open_split(root, heldout_split, false));
+  if (!heldout_split.empty()) heldout.emplace(open_split(root, heldout_split, false));
+  if (!heldout || heldout->size() < 32)
+    std::cerr << "flowcomotion: no held-out retrieval (needs a val.txt or test.txt with at least 32 entries)" << std::endl;
 
   const motion::Normalizer stats = motion::Normalizer::load(root / "Mean.npy", root / "Std.npy", cfg.model.dim_pose);
   ev::EvaluatorVocabulary vocab = tr::evaluator_vocabulary(train, cfg.min_word_count);

@@ -4,8 +4,8 @@ Real Bandai takes of three contents (walk, run, raise both hands) become a Human
 preset, one plain caption per content); a tiny evaluator is trained on its train split by the tool; the bundled
 model is evaluated on the test split (2 replications, R-precision batches of 8, 2 solver steps: a smoke run of
 every part). Checked: the JSON's keys and ranges, the evaluator's sha256, determinism for a fixed seed, that
-the Real row's R-precision is above chance with the true captions and falls to chance when the captions are
-shuffled between clips (so the metric can fail), and the error paths. Run by ctest (examples/CMakeLists.txt):
+the Real row's R-precision (top-3) is well above chance with the true captions and falls below it when the
+captions are shuffled between clips (so the metric can fail), and the error paths. Run by ctest (examples/CMakeLists.txt):
     /usr/bin/python3 tests/cli/test_evaluate_generation.py --binary build/examples/flowcomotion --data-dir ../shared/data
 """
 import argparse
@@ -139,10 +139,13 @@ with tempfile.TemporaryDirectory() as tmp:
     out3 = os.path.join(tmp, "r3.json")
     run("evaluate-generation", "--data", shuffled, "--json", out3, *common)
     if os.path.exists(out3):
-        true_r1 = j1["real"]["r_precision_top1"]["mean"]
-        shuf_r1 = json.load(open(out3))["real"]["r_precision_top1"]["mean"]
-        if not (true_r1 > 0.4 and shuf_r1 < 0.3 and true_r1 > shuf_r1 + 0.2):
-            failures.append(f"Real R@1: {true_r1} with true captions, {shuf_r1} shuffled (chance 0.125)")
+        # Top-3, not top-1: a batch of 8 from 3 contents holds ~2.7 clips per caption, so even a perfect
+        # evaluator ranks its own clip first only ~0.36 of the time, but within the first 3 ~0.75.
+        true_r3 = j1["real"]["r_precision_top3"]["mean"]
+        shuf_r3 = json.load(open(out3))["real"]["r_precision_top3"]["mean"]
+        if not (true_r3 > 0.55 and shuf_r3 < 0.45 and true_r3 > shuf_r3 + 0.2):
+            failures.append(f"Real R@3: {true_r3} with true captions, {shuf_r3} shuffled (chance 0.375)")
+        print(f"Real R@3 {true_r3:.3f} with the true captions, {shuf_r3:.3f} shuffled")
 
     expect_error("no evaluator", ["evaluate-generation", "--data", hml, "--evaluator", os.path.join(tmp, "nope")], 2,
                  "--evaluator")
