@@ -22,6 +22,20 @@ namespace fs = std::filesystem;
 using namespace fcm;
 using namespace fcm::train;
 
+// A representation and a solver of "a user's own", outside the library: the representation reuses the
+// hybrid's machinery under its own name; the solver is Euler under another name. Model takes both through
+// their contracts and the component_name trait, without any edit of the library.
+struct UserRepr : HybridRepr<float> {
+  using Hybrid::Hybrid;
+};
+struct UserEuler : Euler<float> {
+  static constexpr const char* name = "user_euler";
+};
+template <>
+struct fcm::run::component_name<UserRepr> {
+  static constexpr std::string_view value = "user_repr";
+};
+
 namespace {
 
 TrainConfig tiny_config() {
@@ -72,7 +86,7 @@ void write_run(const fs::path& dir, const TrainConfig& cfg, bool stage2 = false,
   head.set_latent_statistics(mean, sd);
   vocab.save(dir / "stage3" / "vocabulary.json");
   ModuleSaveOptions mo;
-  mo.metadata = {{"step", "1"}, {"stage", "3"}, {"block", to_string(cfg.flow.block)}};
+  mo.metadata = {{"step", "1"}, {"stage", "3"}, {"block", cfg.flow.block}};
   for (const auto& [k, v] : extra_meta) mo.metadata[k] = v;
   save_module<float>(dir / "stage3" / "model.safetensors", head, mo);
 }
@@ -268,21 +282,71 @@ TEST_CASE("Model prefers stage 2 and loads Nova, token-only and diffusion runs t
   CHECK(s2.autoencoder_file().filename() == "model.safetensors");
   CHECK(s2.autoencoder_file().parent_path().filename() == "stage2");
 
-  cfg.flow.block = FlowBlockKind::Nova;
+  cfg.flow.block = "nova";
   write_run<HybridRepr<float>, NovaBlock<float>>(tmp / "nova", cfg);
   CHECK(PaperNova::load(tmp / "nova").generate("a person walks", 12, 1).joints.rows() == 12);
 
   TrainConfig tok = tiny_config();
-  tok.representation = RepresentationKind::Token;
+  tok.representation = "token";
   write_run<TokenOnlyRepr<float>>(tmp / "token", tok);
   CHECK(TokenOnlyOrbit::load(tmp / "token").generate("a person walks", 12, 1).joints.allFinite());
 
-  write_run(tmp / "diffusion", tiny_config(), false, {{"objective", "diffusion"}});
+  TrainConfig dif = tiny_config();
+  dif.flow.objective = "diffusion";
+  dif.flow.sample_steps = 20;
+  write_run(tmp / "diffusion", dif, false, {{"objective", "diffusion"}});
   const DiffusionOrbit dm = DiffusionOrbit::load(tmp / "diffusion");
   const Generated g1 = dm.generate("a person walks", 16, 2), g2 = dm.generate("a person walks", 16, 2);
   CHECK(g1.features.allFinite());
   CHECK(g1.features == g2.features);
   CHECK_THROWS_AS(PaperOrbit::load(tmp / "diffusion"), fcm::ConfigError);
+}
+
+TEST_CASE("Model takes the concat coupling, a user's own representation and solver, and names both sides of a mismatch",
+          "[model]") {
+  fcm::test::TempDir tmp("fcm-model-open");
+  TrainConfig concat = tiny_config();
+  concat.representation = "concat";
+  write_run<ConcatHybridRepr<float>>(tmp / "concat", concat);
+  CHECK(ConcatOrbit::load(tmp / "concat").generate("a person walks", 12, 1).joints.allFinite());
+  CHECK_THROWS_WITH(PaperOrbit::load(tmp / "concat"), Catch::Contains("'concat'") && Catch::Contains("'hybrid'"));
+  CHECK_THAT(AnyModel::load(tmp / "concat").description(), Catch::Contains("concat representation"));
+
+  TrainConfig user = tiny_config();
+  user.representation = "user_repr";
+  write_run<UserRepr>(tmp / "user", user);
+  using UserModel = Model<UserRepr, OrbitBlock<float>, FlowMatching<UserEuler>>;
+  const UserModel um = UserModel::load(tmp / "user");
+  CHECK(UserModel::generator_name() == "flow matching, user_euler");
+  // The user's types compute what the library's do on the same weights.
+  const PaperOrbit as_hybrid = [&] {
+    fs::copy(tmp / "user", tmp / "as-hybrid", fs::copy_options::recursive);
+    for (const char* f : {"config.json", "stage3/config.json"})
+      write_file_atomically(tmp / "as-hybrid" / f, to_json(tiny_config()).dump(2) + "\n");
+    return PaperOrbit::load(tmp / "as-hybrid");
+  }();
+  CHECK(um.generate("a person walks", 16, 3).features == as_hybrid.generate("a person walks", 16, 3).features);
+  CHECK_THROWS_WITH(PaperOrbit::load(tmp / "user"), Catch::Contains("'user_repr'") && Catch::Contains("'hybrid'"));
+  CHECK_THROWS_WITH(AnyModel::load(tmp / "user"),
+                    Catch::Contains("representation 'user_repr'") && Catch::Contains("hybrid, latent, token or concat"));
+  CHECK_THROWS_WITH(UserModel::load(tmp / "concat"), Catch::Contains("'concat'") && Catch::Contains("'user_repr'"));
+}
+
+TEST_CASE("AnyModel loads a diffusion run with its own sampler and refuses an ODE solver for it", "[model]") {
+  fcm::test::TempDir tmp("fcm-model-any-diffusion");
+  TrainConfig dif = tiny_config();
+  dif.flow.objective = "diffusion";
+  dif.flow.sample_steps = 10;
+  dif.flow.diffusion.sampler = DiffusionSampler::Ddim;
+  write_run(tmp / "d", dif, false, {{"objective", "diffusion"}});
+  const AnyModel any = AnyModel::load(tmp / "d");
+  CHECK(any.solver() == "ddim");
+  CHECK_THAT(any.description(), Catch::Contains("diffusion"));
+  CHECK(any.generate("a person walks", 16, 4).features == DiffusionOrbit::load(tmp / "d").generate("a person walks", 16, 4).features);
+  CHECK_THROWS_WITH(AnyModel::load(tmp / "d", "heun"), Catch::Contains("'heun'") && Catch::Contains("diffusion"));
+  // A flow-matching run's head is refused by the diffusion type, by the config's objective.
+  CHECK_THROWS_WITH(DiffusionOrbit::load(shared_run().dir),
+                    Catch::Contains("flow.objective 'flow_matching'") && Catch::Contains("'diffusion'"));
 }
 
 TEST_CASE("AnyModel picks the type from the run and the solver name", "[model]") {

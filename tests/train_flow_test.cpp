@@ -100,7 +100,8 @@ struct Setup {
 
 TEST_CASE("flow config: paper defaults for stage 3, strict keys, round trip", "[train][flow][config]") {
   const TrainConfig d = parse_config_text("{}");
-  CHECK(d.flow.block == FlowBlockKind::Orbit);
+  CHECK(d.flow.block == "orbit");
+  CHECK(d.flow.objective == "flow_matching");
   CHECK(d.flow.depth == 15);
   CHECK(d.flow.d_model == 512);
   CHECK(d.flow.heads == 8);
@@ -110,12 +111,29 @@ TEST_CASE("flow config: paper defaults for stage 3, strict keys, round trip", "[
   CHECK(d.flow.cfg_scale == 2.0);
   CHECK(d.flow.p_uncond == 0.1);
   const TrainConfig n = parse_config_text(R"({"flow": {"block": "nova", "text": {"dim": 64, "heads": 4}}})");
-  CHECK(n.flow.block == FlowBlockKind::Nova);
+  CHECK(n.flow.block == "nova");
   CHECK(n.flow.text.dim == 64);
-  CHECK(parse_config(to_json(n)).flow.block == FlowBlockKind::Nova);
+  CHECK(parse_config(to_json(n)).flow.block == "nova");
   CHECK(to_json(parse_config(to_json(tiny_flow_config()))) == to_json(tiny_flow_config()));
   CHECK_THROWS_WITH(parse_config_text(R"({"flow": {"blocks": 3}})"), Catch::Contains("unknown key 'flow.blocks'"));
-  CHECK_THROWS_WITH(parse_config_text(R"({"flow": {"block": "comet"}})"), Catch::Contains("comet"));
+  // Component names are open (a user's block has its own): any name parses, and the library's runtime
+  // dispatch names the value and its choices.
+  CHECK(parse_config_text(R"({"flow": {"block": "comet"}})").flow.block == "comet");
+  CHECK_THROWS_WITH(parse_config_text(R"({"flow": {"block": "Comet!"}})"), Catch::Contains("flow.block 'Comet!'"));
+  CHECK_THROWS_WITH(fcm::run::visit_block<float>("comet", [](auto) {}),
+                    Catch::Contains("flow.block 'comet'") && Catch::Contains("orbit or nova"));
+  CHECK_THROWS_WITH(fcm::run::visit_representation<float>("hybird", [](auto) {}),
+                    Catch::Contains("representation 'hybird'") && Catch::Contains("hybrid, latent, token or concat"));
+  const TrainConfig dcfg = parse_config_text(
+      R"({"flow": {"objective": "diffusion", "sample_steps": 50, "diffusion": {"schedule": "cosine", "prediction": "v", "sampler": "ddim"}}})");
+  CHECK(dcfg.flow.diffusion.schedule == fcm::BetaSchedule::Cosine);
+  CHECK(dcfg.flow.diffusion.prediction == fcm::Prediction::Velocity);
+  CHECK(dcfg.flow.diffusion.sampler == fcm::DiffusionSampler::Ddim);
+  CHECK(to_json(parse_config(to_json(dcfg))) == to_json(dcfg));
+  CHECK_THROWS_WITH(parse_config_text(R"({"flow": {"diffusion": {"prediction": "x0"}}})"),
+                    Catch::Contains("flow.diffusion.prediction 'x0'") && Catch::Contains("epsilon or v"));
+  CHECK_THROWS_WITH(parse_config_text(R"({"flow": {"objective": "diffusion", "sample_steps": 2000}})"),
+                    Catch::Contains("flow.diffusion.train_steps"));
   CHECK_THROWS_WITH(parse_config_text(R"({"flow": {"text": {"dims": 3}}})"), Catch::Contains("flow.text.dims"));
   CHECK_THROWS_WITH(parse_config_text(R"({"flow": {"solver": "rk5"}})"), Catch::Contains("flow.solver"));
   CHECK_THROWS_WITH(parse_config_text(R"({"flow": {"d_model": 30, "heads": 8}})"), Catch::Contains("flow.d_model"));
@@ -200,6 +218,50 @@ TEST_CASE("stage 3 reduces the flow loss on real clips and trains the text encod
   std::string line;
   std::getline(in, line);
   CHECK(line == flow_csv_header());
+}
+
+TEST_CASE("stage 3 trains a diffusion head with the run's schedule and prediction, and records its objective",
+          "[train][flow][diffusion]") {
+  Setup s;
+  s.cfg.flow.objective = "diffusion";
+  s.cfg.flow.diffusion.schedule = BetaSchedule::Cosine;
+  s.cfg.flow.diffusion.prediction = Prediction::Velocity;
+  s.cfg.flow.sample_steps = 20;
+  auto head = s.head();
+  using DiffusionTrainer = FlowTrainer<OrbitBlock<float>, data::BandaiDataset, Diffusion<float>>;
+  // The trainer's generator is the config's: a mismatch names both.
+  TrainConfig fm = s.cfg;
+  fm.flow.objective = "flow_matching";
+  CHECK_THROWS_WITH(DiffusionTrainer(fm, frozen_encoder(s.rep), *head, s.train),
+                    Catch::Contains("'flow_matching'") && Catch::Contains("'diffusion'"));
+  DiffusionTrainer tr(s.cfg, frozen_encoder(s.rep), *head, s.train, &s.heldout);
+  const double heldout0 = tr.heldout_loss();
+  double first = 0, last = 0;
+  const int n = 150, w = 25;
+  for (int k = 0; k < n; ++k) {
+    const FlowStepRecord r = tr.train_step();
+    REQUIRE(std::isfinite(r.loss));
+    if (k < w) first += r.loss / w;
+    if (k >= n - w) last += r.loss / w;
+  }
+  const double heldout1 = tr.heldout_loss();
+  INFO("train loss " << first << " -> " << last << ", held-out " << heldout0 << " -> " << heldout1);
+  CHECK(last < 0.9 * first);
+  CHECK(heldout1 < heldout0);
+  // The held-out loss is the diffusion objective's: the flow-matching loss of the same head differs.
+  TrainConfig as_flow = s.cfg;
+  as_flow.flow.objective = "flow_matching";
+  FlowTrainer<OrbitBlock<float>, data::BandaiDataset> flow_view(as_flow, frozen_encoder(s.rep), *head, s.train, &s.heldout);
+  CHECK(std::abs(flow_view.heldout_loss() - heldout1) > 1e-3);
+
+  const fs::path dir = fs::temp_directory_path() / ("fcm-flow-diffusion-" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  tr.save(dir);
+  Head loaded(s.vocab, s.cfg.flow, s.cfg.model.z_dim());
+  const auto meta = load_module<float>(dir / "model.safetensors", loaded);
+  CHECK(meta.at("objective") == "diffusion");
+  CHECK(meta.at("block") == "orbit");
+  fs::remove_all(dir);
 }
 
 TEST_CASE("stage 3 resume from a checkpoint is bit-exact", "[train][flow][resume]") {

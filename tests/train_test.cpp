@@ -83,7 +83,7 @@ std::map<std::string, Matrix<float>> snapshot(Autoencoder<R>& m) {
 
 TEST_CASE("train config: paper defaults, strict keys, round trip", "[train][config]") {
   const TrainConfig d = parse_config_text("{}");
-  CHECK(d.representation == RepresentationKind::Hybrid);
+  CHECK(d.representation == "hybrid");
   CHECK(d.model.d_model == 256);
   CHECK(d.model.layers == 6);
   CHECK(d.model.z_dim() == 256);

@@ -37,7 +37,7 @@ fcm::eval::ReconstructionMetrics evaluate_clips(const tr::TrainConfig& cfg, cons
   const Reconstructor reconstruct = load_reconstructor(cfg, model_file);
   const motion::Normalizer plain = motion::Normalizer::load(dir / "Mean.npy", dir / "Std.npy");
   const motion::Normalizer norm = plain.with_feature_bias(cfg.data.feat_bias);
-  const Index K = cfg.representation == tr::RepresentationKind::Latent ? 0 : cfg.model.codebook_size;
+  const Index K = cfg.representation == fcm::run::name_of<fcm::LatentOnlyRepr<float>>() ? 0 : cfg.model.codebook_size;
   fcm::eval::ReconstructionEvaluator ev(plain.stddev(), K);
   for (size_t i = 0; i < n; ++i) {
     const Matrix<double> f = clip(i);
@@ -79,7 +79,7 @@ void run_evaluate(const EvaluateArgs& a) {
   }
   nlohmann::json blocks = nlohmann::json::object();
   for (size_t k = 0; k < motion::kFeatureBlocks.size(); ++k) blocks[motion::kFeatureBlocks[k].name] = m.block_rmse[k];
-  const nlohmann::json j = {{"model", model_file.string()}, {"representation", tr::to_string(cfg.representation)},
+  const nlohmann::json j = {{"model", model_file.string()}, {"representation", cfg.representation},
                             {"split", a.split}, {"clips", m.clips}, {"frames", m.frames},
                             {"mpjpe_mm", m.mpjpe_mm}, {"global_mpjpe_mm", m.global_mpjpe_mm},
                             {"root_error_mm", m.root_error_mm}, {"block_rmse_std", blocks},

@@ -45,6 +45,18 @@ fcm::AnyModel load_model(const std::string& dir, const std::string& solver) {
   std::error_code ec;
   if (!fs::is_directory(dir, ec))
     throw UsageError("--model " + dir + ": not a directory (a run directory written by flowcomotion train)");
+  // --solver chooses among ODE solvers: a head trained for another objective samples with its own sampler.
+  if (!solver.empty()) {
+    std::string objective;
+    try {
+      objective = fcm::run::load_configs(dir).stage3.flow.objective;
+    } catch (const fcm::Error&) {
+      // a broken directory is reported by AnyModel::load below, by the file at fault
+    }
+    if (!objective.empty() && objective != fcm::run::name_of<fcm::FlowMatching<fcm::Euler<float>>>())
+      throw UsageError("--solver " + solver + ": the model in " + dir + " was trained for " + objective +
+                       ", which samples with its own sampler (stage3/config.json flow.diffusion.sampler), not an ODE solver");
+  }
   try {
     return fcm::AnyModel::load(dir, solver);
   } catch (const fcm::IoError& e) {

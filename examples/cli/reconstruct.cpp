@@ -10,7 +10,7 @@
 #include "fcm/motion/features.hpp"
 #include "fcm/run/autoencoder.hpp"
 #include "fcm/run/config.hpp"
-#include "fcm/run/kinds.hpp"
+#include "fcm/run/components.hpp"
 
 namespace fcm_cli {
 

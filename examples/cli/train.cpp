@@ -29,7 +29,7 @@
 #include "fcm/io/npy.hpp"
 #include "fcm/motion/features.hpp"
 #include "fcm/run/config.hpp"
-#include "fcm/run/kinds.hpp"
+#include "fcm/run/components.hpp"
 #include "fcm/train/flow_stage.hpp"
 #include "fcm/train/trainer.hpp"
 
@@ -172,7 +172,7 @@ void keep_freed_memory() {
 
 // Stage 3: the learned text encoder and the flow head on the frozen stage 2 (or stage 1) model of OUT,
 // trained on the training split, with the held-out flow loss of the test split in the log.
-template <class Block, class DS>
+template <class Block, class G, class DS>
 void train_flow_with(const tr::TrainConfig& cfg, const TrainArgs& a, const tr::LatentEncoder<float>& encode,
                      const DS& train_ds, const DS& test_ds, const motion::Normalizer& norm) {
   const fs::path stage_dir = fs::path(a.out) / "stage3";
@@ -200,7 +200,7 @@ void train_flow_with(const tr::TrainConfig& cfg, const TrainArgs& a, const tr::L
     const auto [mean, sd] = tr::latent_statistics<float>(encode, cfg.model.z_dim(), batcher);
     head.set_latent_statistics(mean, sd);
   }
-  tr::FlowTrainer<Block, DS> trainer(cfg, encode, head, batcher, &heldout);
+  tr::FlowTrainer<Block, DS, G> trainer(cfg, encode, head, batcher, &heldout);
   if (a.resume) trainer.load(stage_dir);
   fs::create_directories(stage_dir);
   if (!a.resume) fcm::write_file_atomically(stage_dir / "config.json", tr::to_json(cfg).dump(2) + "\n");
@@ -217,10 +217,12 @@ void train_stage3_with(const tr::TrainConfig& cfg, const TrainArgs& a, const DS&
   tr::Autoencoder<R> rep(cfg.model);
   fcm::load_module<float>(run_model_file(out, "--out"), rep);
   const tr::LatentEncoder<float> encode = tr::frozen_encoder(rep);
-  if (cfg.flow.block == tr::FlowBlockKind::Orbit)
-    train_flow_with<fcm::OrbitBlock<float>, DS>(cfg, a, encode, train_ds, test_ds, norm);
-  else
-    train_flow_with<fcm::NovaBlock<float>, DS>(cfg, a, encode, train_ds, test_ds, norm);
+  fcm::run::visit_block<float>(cfg.flow.block, [&]<class Block>(std::type_identity<Block>) {
+    if (cfg.flow.objective == fcm::run::name_of<fcm::Diffusion<float>>())
+      train_flow_with<Block, fcm::Diffusion<float>, DS>(cfg, a, encode, train_ds, test_ds, norm);
+    else
+      train_flow_with<Block, fcm::FlowMatching<fcm::Euler<float>>, DS>(cfg, a, encode, train_ds, test_ds, norm);
+  });
 }
 
 // The run's earlier stages must have trained the model (and, resuming stage 3, the flow head) this
@@ -245,6 +247,7 @@ void check_run_directory(const tr::TrainConfig& cfg, const TrainArgs& a) {
     const auto head_of = [](const tr::TrainConfig& c) {
       nlohmann::json f = tr::to_json(c)["flow"];
       for (const char* k : {"optim", "eval_every", "eval_batches", "sample_steps", "solver", "cfg_scale"}) f.erase(k);
+      for (const char* k : {"sampler", "eta"}) f["diffusion"].erase(k);
       return f;
     };
     if (head_of(tr::load_config(stage_dir / "config.json")) != head_of(cfg))
@@ -288,9 +291,24 @@ void run_train_humanml3d(const tr::TrainConfig& cfg, const TrainArgs& a) {
   });
 }
 
+// The names the config gives must be types this program was built with, checked before any data is read.
+void check_components(const tr::TrainConfig& cfg, const TrainArgs& a) {
+  try {
+    fcm::run::visit_representation<float>(cfg.representation, [](auto) {});
+    fcm::run::visit_block<float>(cfg.flow.block, [](auto) {});
+  } catch (const fcm::ConfigError& e) {
+    throw UsageError("--config " + a.config + ": " + e.what());
+  }
+  if (std::find(fcm::run::kObjectiveNames.begin(), fcm::run::kObjectiveNames.end(), cfg.flow.objective) ==
+      fcm::run::kObjectiveNames.end())
+    throw UsageError("--config " + a.config + ": flow.objective '" + cfg.flow.objective + "' is not one this program was built with (expected " +
+                     fcm::choices_text(fcm::run::kObjectiveNames) + ")");
+}
+
 void run_train(const TrainArgs& a) {
   keep_freed_memory();
   const tr::TrainConfig cfg = tr::load_config(a.config);
+  check_components(cfg, a);
   const fs::path out = a.out;
   if (!fs::is_directory(a.data)) throw UsageError("--data " + a.data + ": not a directory");
   check_run_directory(cfg, a);

@@ -13,10 +13,12 @@
 // floor(T / 4) latent frames, so any T in [min_frames(), max_frames()] is generated as asked.
 //
 // Model<R, Block, Generator>: R the representation (HybridRepr<float> = the paper's, LatentOnlyRepr /
-// TokenOnlyRepr = Table 3's ablation rows), Block the flow block (OrbitBlock / NovaBlock), Generator the
-// sampler (FlowMatching<Euler<float>> = the paper's 40 Euler steps, FlowMatching<Heun/Midpoint/RK4<float>>,
-// or Diffusion<float>, Table 4's baseline). The three must agree on the scalar. AnyModel picks the type at
-// run time from the run directory and a solver name (the CLI's way).
+// TokenOnlyRepr = Table 3's ablation rows, ConcatHybridRepr the coupling's), Block the flow block
+// (OrbitBlock / NovaBlock), Generator the sampler (FlowMatching<Euler<float>> = the paper's 40 Euler steps,
+// FlowMatching<Heun/Midpoint/RK4<float>>, or Diffusion<float>, Table 4's baseline). Any types of the
+// slots' contracts work, a user's own included: a run records each one's fcm::run::component_name, which
+// load() checks. The three must agree on the scalar. AnyModel picks among the library's types at run time
+// from the run directory and a solver name (the CLI's way).
 //
 // Seeds. Sample b's z0 is drawn from fcm::Rng(seed_b) on its own latent rows, row by row, exactly what
 // FlowMatching::sample draws for a batch of one. So a request gives the same motion alone or inside any
@@ -31,18 +33,20 @@
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/flow/blocks.hpp"
+#include "fcm/flow/concepts.hpp"
 #include "fcm/flow/diffusion.hpp"
 #include "fcm/flow/flow_matching.hpp"
 #include "fcm/flow/solver.hpp"
 #include "fcm/io/checkpoint.hpp"
 #include "fcm/motion/features.hpp"
+#include "fcm/repr/concepts.hpp"
 #include "fcm/repr/representation.hpp"
 #include "fcm/repr/vae.hpp"
 #include "fcm/run/autoencoder.hpp"
 #include "fcm/run/config.hpp"
 #include "fcm/run/directory.hpp"
 #include "fcm/run/flow_head.hpp"
-#include "fcm/run/kinds.hpp"
+#include "fcm/run/components.hpp"
 #include "fcm/text/vocabulary.hpp"
 
 #include <algorithm>
@@ -89,57 +93,24 @@ struct Generated {
 
 namespace model_detail {
 
-template <class>
-inline constexpr bool always_false = false;
-
-template <class R>
-constexpr run::RepresentationKind representation_kind() {
-  constexpr auto kind = run::kind_of<run::RepresentationKind, R>();
-  static_assert(kind.has_value(), "fcm::Model: R must be HybridRepr<T>, LatentOnlyRepr<T> or TokenOnlyRepr<T> (what a run directory records)");
-  return *kind;
-}
-
-template <class Block>
-constexpr run::FlowBlockKind block_kind() {
-  constexpr auto kind = run::kind_of<run::FlowBlockKind, Block>();
-  static_assert(kind.has_value(), "fcm::Model: Block must be OrbitBlock<T> or NovaBlock<T>");
-  return *kind;
-}
-
-// How each generator is built from the run's stage-3 configuration and the call's options.
+// How Model builds its generator for a call: the run's "flow" section with the call's steps and guidance,
+// through run::generator_factory (fcm/run/flow_head.hpp), which a generator of your own also goes through.
 template <class G>
 struct GeneratorTraits {
-  static_assert(always_false<G>, "fcm::Model: Generator must be FlowMatching<Solver> or Diffusion<T>");
-};
-
-template <class S>
-struct GeneratorTraits<FlowMatching<S>> {
-  using Scalar = typename S::Scalar;
-  static constexpr bool stochastic = false;
-  static constexpr const char* objective = "flow_matching";
-  static std::string name() { return std::string("flow matching, ") + S::name; }
-  static FlowMatching<S> make(const run::FlowStageConfig& f, int steps, double cfg_scale) {
-    FlowMatchingConfig c = run::flow_matching_config(f);
-    c.steps = steps;
-    c.cfg_scale = cfg_scale;
-    c.cfg = cfg_scale != 1.0;
-    return FlowMatching<S>(c);
+  static_assert(run::GeneratorFromRun<G>,
+                "fcm::Model: the Generator needs `static G from_run(const fcm::run::FlowStageConfig&)` or a "
+                "specialisation of fcm::run::generator_factory<G> (fcm/run/flow_head.hpp)");
+  using Scalar = typename G::Scalar;
+  static G make(run::FlowStageConfig f, int steps, double cfg_scale) {
+    f.sample_steps = steps;
+    f.cfg_scale = cfg_scale;
+    return run::generator_factory<G>::make(f);
   }
-};
-
-template <class T>
-struct GeneratorTraits<Diffusion<T>> {
-  using Scalar = T;
-  static constexpr bool stochastic = true;
-  static constexpr const char* objective = "diffusion";
-  static std::string name() { return "diffusion (DDPM)"; }
-  static Diffusion<T> make(const run::FlowStageConfig& f, int steps, double cfg_scale) {
-    DiffusionConfig c;
-    c.steps = steps;
-    c.cfg_scale = cfg_scale;
-    c.cfg = cfg_scale != 1.0;
-    c.p_uncond = f.p_uncond;
-    return Diffusion<T>(c);
+  static std::string name() {
+    if constexpr (requires { G::SolverType::name; })
+      return std::string("flow matching, ") + G::SolverType::name;
+    else
+      return std::string(run::name_of<G>());
   }
 };
 
@@ -163,6 +134,11 @@ inline double seconds_since(std::chrono::steady_clock::time_point t0) {
 
 template <class R, class Block, class Generator>
 class Model {
+  static_assert(check_generator<Generator>());
+  static_assert(Representation<R, typename detail::scalar_or<R, float>::type>,
+                "fcm::Model: R must satisfy fcm::Representation (fcm/repr/concepts.hpp): Config, Context, forward "
+                "-> {z, commit, kl}, out_dim(), backward, update_codebook and visit_parameters, e.g. "
+                "fcm::Hybrid<YourQuantizer, GaussianBranch<float>, ResidualMlpCoupling<float>>");
   using Traits = model_detail::GeneratorTraits<Generator>;
 
  public:
@@ -183,23 +159,25 @@ class Model {
   // is not this type's; every message names the file.
   static Model load(const std::filesystem::path& dir) {
     const auto [recorded, cfg] = run::load_configs(dir);
-    constexpr run::RepresentationKind kind = model_detail::representation_kind<R>();
-    constexpr run::FlowBlockKind block_kind = model_detail::block_kind<Block>();
-    if (recorded.representation != kind)
+    const std::string repr_name(run::name_of<R>()), block_name(run::name_of<Block>()),
+        objective_name(run::name_of<Generator>());
+    if (recorded.representation != repr_name)
       throw ConfigError("model directory '" + dir.string() + "': config.json records representation '" +
-                                  run::to_string(recorded.representation) + "', this model type is '" +
-                                  run::to_string(kind) + "'");
-    if (run::to_json(recorded)["model"] != run::to_json(cfg)["model"] || cfg.representation != kind)
+                        recorded.representation + "', this model type is '" + repr_name + "'");
+    if (run::to_json(recorded)["model"] != run::to_json(cfg)["model"] || cfg.representation != repr_name)
       throw FormatError("model directory '" + dir.string() + "': stage3/config.json records another representation "
                         "model than config.json (stage 3 was trained on a different run)");
     if (recorded.data.feat_bias != cfg.data.feat_bias)
       throw FormatError("model directory '" + dir.string() + "': stage3/config.json has data.feat_bias " +
                         std::to_string(cfg.data.feat_bias) + ", config.json " + std::to_string(recorded.data.feat_bias) +
                         " (stage 3's latents came from differently normalised features)");
-    if (cfg.flow.block != block_kind)
+    if (cfg.flow.block != block_name)
       throw ConfigError("model directory '" + dir.string() + "': stage3/config.json records flow.block '" +
-                                  run::to_string(cfg.flow.block) + "', this model type is '" +
-                                  run::to_string(block_kind) + "'");
+                        cfg.flow.block + "', this model type is '" + block_name + "'");
+    if (cfg.flow.objective != objective_name)
+      throw ConfigError("model directory '" + dir.string() + "': stage3/config.json records flow.objective '" +
+                        cfg.flow.objective + "', this model type samples with " + Traits::name() + " ('" +
+                        objective_name + "')");
 
     const int ae_stage = run::autoencoder_stage(dir);
     const std::string ae_file = run::stage_file(ae_stage, run::kModelFile);
@@ -222,16 +200,16 @@ class Model {
                                      cfg.model.z_dim());
     const auto meta = load_module<Scalar>(dir / head_file, *m.head_);
     const auto block = meta.find("block");
-    if (block != meta.end() && block->second != run::to_string(cfg.flow.block))
+    if (block != meta.end() && block->second != cfg.flow.block)
       throw FormatError("checkpoint '" + (dir / head_file).string() + "': metadata block '" + block->second +
-                        "' differs from stage3/config.json's flow.block '" + run::to_string(cfg.flow.block) + "'");
-    // The CLI's stage 3 trains flow matching and records no objective; a head trained otherwise must say so.
+                        "' differs from stage3/config.json's flow.block '" + cfg.flow.block + "'");
+    // Heads trained before the objective was recorded were all flow matching.
     const auto obj = meta.find("objective");
     const std::string objective = obj == meta.end() ? "flow_matching" : obj->second;
-    if (objective != Traits::objective)
+    if (objective != objective_name)
       throw ConfigError("model directory '" + dir.string() + "': stage3/model.safetensors was trained with " +
-                                  objective + ", this model type samples with " + Traits::name() +
-                                  " (its metadata \"objective\" must be \"" + Traits::objective + "\")");
+                        objective + ", this model type samples with " + Traits::name() +
+                        " (its metadata \"objective\" must be \"" + objective_name + "\")");
     m.head_->network().pin_weights();  // loaded for inference: one packed copy for every sample
     return m;
   }
@@ -354,20 +332,26 @@ class Model {
 };
 
 // ---- the variants, by name ---------------------------------------------------------------------------------
+// Every choice of the paper's ablations is one of these aliases; fcm/variants.hpp lists them for the
+// experiment harness. A run trained for one (config.json "representation", stage3/config.json "flow.block"
+// and "flow.objective") loads as that alias with any solver of the same objective.
 using PaperOrbit = Model<HybridRepr<float>, OrbitBlock<float>, FlowMatching<Euler<float>>>;  // the paper's sampler
 using PaperNova = Model<HybridRepr<float>, NovaBlock<float>, FlowMatching<Euler<float>>>;
 using LatentOnlyOrbit = Model<LatentOnlyRepr<float>, OrbitBlock<float>, FlowMatching<Euler<float>>>;  // Table 3
 using TokenOnlyOrbit = Model<TokenOnlyRepr<float>, OrbitBlock<float>, FlowMatching<Euler<float>>>;    // Table 3
+using ConcatOrbit = Model<ConcatHybridRepr<float>, OrbitBlock<float>, FlowMatching<Euler<float>>>;  // coupling
 using OrbitHeun = Model<HybridRepr<float>, OrbitBlock<float>, FlowMatching<Heun<float>>>;
 using OrbitMidpoint = Model<HybridRepr<float>, OrbitBlock<float>, FlowMatching<Midpoint<float>>>;
 using OrbitRK4 = Model<HybridRepr<float>, OrbitBlock<float>, FlowMatching<RK4<float>>>;
-// Table 4's baseline: needs a head trained with Diffusion::training_pair, whose stage3/model.safetensors
-// metadata says "objective": "diffusion". The CLI's stage 3 trains flow matching only, so no CLI run loads.
+// Table 4's diffusion rows: a head trained with flow.objective "diffusion" (its schedule, prediction and
+// sampler are the run's flow.diffusion section).
 using DiffusionOrbit = Model<HybridRepr<float>, OrbitBlock<float>, Diffusion<float>>;
+using LatentOnlyDiffusionOrbit = Model<LatentOnlyRepr<float>, OrbitBlock<float>, Diffusion<float>>;
 
 // ---- runtime choice ----------------------------------------------------------------------------------------
-// The model type picked from the run directory (representation, block) and a solver name, behind one
-// interface: what a command-line tool needs. Flow matching only (the objective the CLI trains).
+// The model type picked from the run directory (representation, block, objective) and a solver name,
+// behind one interface: what a command-line tool needs. Only the library's own types (run::Builtin*); a
+// run of a user's composition loads as its Model<R, Block, G>.
 class AnyModel {
  public:
   using Request = GenerateRequest;
@@ -378,17 +362,34 @@ class AnyModel {
     return s;
   }
 
-  // solver: one of kSolverNames (flow/solver.hpp), or "" for the run's flow.solver.
+  // solver: one of kSolverNames (flow/solver.hpp), or "" for the run's flow.solver; a diffusion head
+  // takes no solver (its sampler is the run's flow.diffusion.sampler).
   static AnyModel load(const std::filesystem::path& dir, const std::string& solver = "") {
     if (!solver.empty()) visit_solver<float>(solver, [](auto) {});  // a bad name is reported before any file
     const auto [recorded, s3] = run::load_configs(dir);
     AnyModel out;
-    out.solver_ = solver.empty() ? s3.flow.solver : solver;
+    const std::string& objective = s3.flow.objective;
+    if (objective == run::name_of<Diffusion<float>>()) {
+      if (!solver.empty())
+        throw ConfigError("model directory '" + dir.string() + "': solver '" + solver + "' given, but its head was "
+                          "trained for diffusion, which samples with flow.diffusion.sampler ('" +
+                          run::to_string(s3.flow.diffusion.sampler) + "'), not an ODE solver");
+      out.solver_ = run::to_string(s3.flow.diffusion.sampler);
+    } else if (objective == run::name_of<FlowMatching<Euler<float>>>()) {
+      out.solver_ = solver.empty() ? s3.flow.solver : solver;
+    } else {
+      throw ConfigError("model directory '" + dir.string() + "': stage3/config.json records flow.objective '" +
+                        objective + "', not one this program was built with (expected " +
+                        choices_text(run::kObjectiveNames) + ")");
+    }
     out.impl_ = run::visit_representation<float>(recorded.representation, [&](auto repr) {
-      return run::visit_block<float>(s3.flow.block, [&](auto block) {
+      return run::visit_block<float>(s3.flow.block, [&](auto block) -> std::unique_ptr<Concept> {
+        using R = typename decltype(repr)::type;
+        using B = typename decltype(block)::type;
+        if (objective == run::name_of<Diffusion<float>>())
+          return std::make_unique<Impl<Model<R, B, Diffusion<float>>>>(Model<R, B, Diffusion<float>>::load(dir));
         return visit_solver<float>(out.solver_, [&](auto solver_type) -> std::unique_ptr<Concept> {
-          using M = Model<typename decltype(repr)::type, typename decltype(block)::type,
-                          FlowMatching<typename decltype(solver_type)::type>>;
+          using M = Model<R, B, FlowMatching<typename decltype(solver_type)::type>>;
           return std::make_unique<Impl<M>>(M::load(dir));
         });
       });
@@ -430,8 +431,8 @@ class AnyModel {
     Index max_frames() const override { return model.max_frames(); }
     const run::TrainConfig& config() const override { return model.config(); }
     std::string description() const override {
-      return run::to_string(model.config().representation) + " representation (stage " +
-             std::to_string(model.autoencoder_stage()) + "), " + run::to_string(model.config().flow.block) +
+      return model.config().representation + " representation (stage " +
+             std::to_string(model.autoencoder_stage()) + "), " + model.config().flow.block +
              " block, " + M::generator_name();
     }
     void set_threads(int t) override { model.set_threads(t); }

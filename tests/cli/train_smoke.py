@@ -92,6 +92,34 @@ with tempfile.TemporaryDirectory() as tmp:
         if not os.path.exists(os.path.join(out, f)):
             failures.append(f"missing {f}")
 
+    # Table 4's diffusion head on the same frozen representation: trained by the same command with
+    # flow.objective "diffusion", recorded in its checkpoint, sampled by generate with the run's sampler.
+    import shutil
+    dout = os.path.join(tmp, "run-diffusion")
+    shutil.copytree(out, dout, ignore=shutil.ignore_patterns("stage3"))
+    cfgd = dict(cfg3, flow=dict(cfg3["flow"], objective="diffusion", sample_steps=8,
+                                diffusion={"train_steps": 100, "prediction": "v", "sampler": "ddim"}))
+    cfgd_path = os.path.join(tmp, "cfgd.json")
+    json.dump(cfgd, open(cfgd_path, "w"))
+    run("train", "--stage", "3", "--config", cfgd_path, "--data", bandai, "--out", dout)
+    rec3 = json.load(open(os.path.join(dout, "stage3", "config.json"))) if os.path.exists(os.path.join(dout, "stage3", "config.json")) else {}
+    if rec3.get("flow", {}).get("objective") != "diffusion" or rec3["flow"]["diffusion"].get("prediction") != "v":
+        failures.append(f"stage 3 diffusion config not recorded: {rec3.get('flow')}")
+    gd = os.path.join(tmp, "gd.npy")
+    p = run("generate", "--model", dout, "--text", "a person walks forward", "--frames", "40", "--out", gd)
+    if not os.path.exists(gd) or "diffusion" not in p.stderr + p.stdout:
+        failures.append(f"generate with the diffusion head: {p.stderr[-500:]!r}")
+    p = run("generate", "--model", dout, "--text", "a person walks", "--solver", "heun", "--out", gd + "2.npy", want=2)
+    if "diffusion" not in p.stderr or os.path.exists(gd + "2.npy"):
+        failures.append(f"an ODE solver for a diffusion head should be refused: {p.stderr!r}")
+    # A representation name this program was not built with is refused before anything is written.
+    badr = dict(cfg, representation="comet")
+    badr_path = os.path.join(tmp, "badr.json")
+    json.dump(badr, open(badr_path, "w"))
+    p = run("train", "--stage", "1", "--config", badr_path, "--data", bandai, "--out", os.path.join(tmp, "r3"), want=2)
+    if "'comet'" not in p.stderr or "hybrid, latent, token or concat" not in p.stderr or os.path.exists(os.path.join(tmp, "r3")):
+        failures.append(f"unknown representation: {p.stderr!r}")
+
     clip = os.path.join(bandai, "dataset-2", "data", "dataset-2_walk-turn-left_normal_001.bvh")
     rec = os.path.join(tmp, "rec.npy")
     run("reconstruct", "--model", out, "--skeleton", "bandai", clip, rec)

@@ -178,6 +178,11 @@ concept SolverTraits = requires {
 };
 
 template <class S>
+concept SolverName = requires {
+  { S::name } -> std::convertible_to<std::string_view>;
+};
+
+template <class S>
 concept SolverStep = requires(S& s, VelocityArchetype<typename S::Scalar>& f, Matrix<typename S::Scalar>& z,
                               typename S::Scalar t, Index n) {
   s.reserve(n, n);
@@ -199,7 +204,7 @@ struct solver_scalar_or<S, Fallback> {
 }  // namespace detail
 
 template <class S>
-concept Solver = detail::SolverScalar<S> && detail::SolverTraits<S> && detail::SolverStep<S>;
+concept Solver = detail::SolverScalar<S> && detail::SolverTraits<S> && detail::SolverName<S> && detail::SolverStep<S>;
 
 namespace detail {
 
@@ -215,6 +220,10 @@ constexpr bool check_solver() {
     static_assert(SolverTraits<S>,
                   "the Solver needs `static constexpr int order` and `static constexpr int evaluations` "
                   "(velocity calls per step); see docs/flow-sampling.md");
+  else if constexpr (!SolverName<S>)
+    static_assert(SolverName<S>,
+                  "the Solver needs `static constexpr const char* name` (what a run's flow.solver and the "
+                  "command line call it, e.g. \"euler\"); see docs/flow-sampling.md");
   else
     static_assert(SolverStep<S>,
                   "the Solver needs reserve(rows, cols) and step(f, z, t, h) that advances z (Matrix<Scalar>&) "

@@ -18,6 +18,7 @@
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/flow/blocks.hpp"
+#include "fcm/flow/concepts.hpp"
 #include "fcm/nn/activation.hpp"
 #include "fcm/nn/embedding.hpp"
 #include "fcm/nn/linear.hpp"
@@ -234,6 +235,8 @@ class FlowTextConditioner {
 
 template <class Block>
 class FlowTransformer {
+  static_assert(check_flow_block<Block>());
+
  public:
   using Scalar = typename Block::Scalar;
   using T = Scalar;

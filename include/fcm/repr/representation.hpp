@@ -445,6 +445,10 @@ template <class T>
 using LatentOnlyRepr = LatentOnly<GaussianBranch<T>>;
 template <class T>
 using TokenOnlyRepr = TokenOnly<MultiScaleRvq<T>>;
+// The coupling ablation (DESIGN §3 "alternative couplings ... are policies"): the same two branches joined
+// by the parameter-free z = [z_q | z_c] instead of the residual MLP.
+template <class T>
+using ConcatHybridRepr = Hybrid<MultiScaleRvq<T>, GaussianBranch<T>, ConcatCoupling<T>>;
 
 template <class T>
 typename HybridRepr<T>::Config table3_hybrid_config(Index d_model = 256) {

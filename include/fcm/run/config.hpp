@@ -3,7 +3,8 @@
 // an error naming it with its full path ("model.d_modle"), so a typo never silently trains the default.
 //
 // {
-//   "representation": "hybrid" | "latent" | "token",       Table 3's rows (hybrid = the paper's model)
+//   "representation": "hybrid" | "latent" | "token" | "concat",   Table 3's rows (hybrid = the paper's model),
+//                     concat the parameter-free coupling; any name of fcm::run::component_name (components.hpp)
 //   "seed": 0,
 //   "model": { "d_model", "layers", "heads", "mlp_hidden", "dropout", "max_latent_len",
 //              "token_dim", "latent_dim", "codebook_size", "scales": [8,4,2,1] },
@@ -20,7 +21,11 @@
 //              "text": { "dim", "layers", "heads", "max_tokens", "min_count", "dropout", "unk_dropout" },
 //              "p_uncond", "time": "uniform" | "logit_normal", "logit_mean", "logit_std",
 //              "optim": { as above, for stage 3 }, "batch_size", "max_length", "eval_every", "eval_batches",
-//              "sample_steps", "solver": "euler" | "heun" | "midpoint" | "rk4", "cfg_scale" }     stage 3
+//              "sample_steps", "solver": "euler" | "heun" | "midpoint" | "rk4", "cfg_scale",
+//              "objective": "flow_matching" | "diffusion",                    Table 4's generation heads
+//              "diffusion": { "train_steps", "schedule": "linear" | "cosine", "beta_start", "beta_end",
+//                             "cosine_offset", "max_beta", "prediction": "epsilon" | "v",
+//                             "sampler": "ddpm" | "ddim", "eta" } }                            stage 3
 // }
 //
 // Multi-view distillation (train/distiller.hpp) runs in stage 1 when loss.distill > 0 and the representation
@@ -32,7 +37,7 @@
 #include "fcm/core/tensor.hpp"
 #include "fcm/flow/solver.hpp"
 #include "fcm/repr/kinematic_loss.hpp"
-#include "fcm/run/kinds.hpp"
+#include "fcm/run/components.hpp"
 
 #include <nlohmann/json.hpp>
 
@@ -129,8 +134,21 @@ struct TextModelConfig {
 // Stage 3 (§3.5, appendix E.3-E.4): the flow head on the frozen representation. Sizes are the paper's
 // (15 blocks, width 512, 8 heads, dropout 0.1); the optimiser is DiT's / MLD's (AdamW, lr 1e-4), as the
 // paper gives none.
+// Table 4's diffusion head (flow/diffusion.hpp's DiffusionConfig; steps and guidance are the flow section's
+// sample_steps and cfg_scale). Used when flow.objective is "diffusion": training draws its pairs and the
+// sampler denoises with the same schedule and prediction.
+struct DiffusionStageConfig {
+  Index train_steps = 1000;
+  BetaSchedule schedule = BetaSchedule::Linear;
+  double beta_start = 1e-4, beta_end = 0.02;        // linear
+  double cosine_offset = 0.008, max_beta = 0.999;   // cosine
+  Prediction prediction = Prediction::Epsilon;
+  DiffusionSampler sampler = DiffusionSampler::Ddpm;
+  double eta = 0.0;                                 // DDIM only
+};
+
 struct FlowStageConfig {
-  FlowBlockKind block = FlowBlockKind::Orbit;
+  std::string block = "orbit";  // component_name of the flow block: "orbit" | "nova" | a user's
   Index d_model = 512;
   Index depth = 15;
   Index heads = 8;
@@ -155,10 +173,12 @@ struct FlowStageConfig {
   Index sample_steps = 40;        // defaults for generation (appendix F: L = 40, s = 2)
   std::string solver = "euler";
   double cfg_scale = 2.0;
+  std::string objective = "flow_matching";  // component_name of the generator the head is trained for
+  DiffusionStageConfig diffusion;
 };
 
 struct TrainConfig {
-  RepresentationKind representation = RepresentationKind::Hybrid;
+  std::string representation = "hybrid";  // component_name of the representation
   std::uint64_t seed = 0;
   ModelConfig model;
   LossConfig loss;
@@ -231,6 +251,13 @@ inline auto json_keys(const TextModelConfig&) {
                     Key{"max_tokens", &X::max_tokens}, Key{"min_count", &X::min_count}, Key{"dropout", &X::dropout},
                     Key{"unk_dropout", &X::unk_dropout}};
 }
+inline auto json_keys(const DiffusionStageConfig&) {
+  using D = DiffusionStageConfig;
+  return std::tuple{Key{"train_steps", &D::train_steps}, Key{"schedule", &D::schedule},
+                    Key{"beta_start", &D::beta_start}, Key{"beta_end", &D::beta_end},
+                    Key{"cosine_offset", &D::cosine_offset}, Key{"max_beta", &D::max_beta},
+                    Key{"prediction", &D::prediction}, Key{"sampler", &D::sampler}, Key{"eta", &D::eta}};
+}
 inline auto json_keys(const FlowStageConfig&) {
   using F = FlowStageConfig;
   return std::tuple{Key{"block", &F::block}, Key{"d_model", &F::d_model}, Key{"depth", &F::depth},
@@ -239,7 +266,8 @@ inline auto json_keys(const FlowStageConfig&) {
                     Key{"time", &F::time}, Key{"logit_mean", &F::logit_mean}, Key{"logit_std", &F::logit_std},
                     Key{"optim", &F::optim}, Key{"batch_size", &F::batch_size}, Key{"max_length", &F::max_length},
                     Key{"eval_every", &F::eval_every}, Key{"eval_batches", &F::eval_batches},
-                    Key{"sample_steps", &F::sample_steps}, Key{"solver", &F::solver}, Key{"cfg_scale", &F::cfg_scale}};
+                    Key{"sample_steps", &F::sample_steps}, Key{"solver", &F::solver}, Key{"cfg_scale", &F::cfg_scale},
+                    Key{"objective", &F::objective}, Key{"diffusion", &F::diffusion}};
 }
 inline auto json_keys(const TrainConfig&) {
   using C = TrainConfig;
@@ -360,6 +388,24 @@ inline void validate(const TrainConfig& c) {
   need(f.sample_steps > 0 && f.cfg_scale >= 0, "flow.sample_steps must be positive and cfg_scale >= 0");
   need(std::find(kSolverNames.begin(), kSolverNames.end(), f.solver) != kSolverNames.end(),
        "flow.solver must be " + solver_names_text());
+  const auto is_name = [](const std::string& n) {
+    return !n.empty() && std::all_of(n.begin(), n.end(), [](char ch) {
+      return (ch >= 'a' && ch <= 'z') || (ch >= '0' && ch <= '9') || ch == '_';
+    });
+  };
+  need(is_name(c.representation), "representation '" + c.representation +
+                                      "' must be a component name of lower-case letters, digits and '_' (hybrid, latent, token, concat or a user's)");
+  need(is_name(f.block), "flow.block '" + f.block + "' must be a component name of lower-case letters, digits and '_' (orbit, nova or a user's)");
+  need(is_name(f.objective), "flow.objective '" + f.objective + "' must be a component name (flow_matching, diffusion or a user's)");
+  const DiffusionStageConfig& df = f.diffusion;
+  need(df.train_steps >= 2, "flow.diffusion.train_steps must be >= 2");
+  need(df.beta_start > 0 && df.beta_start <= df.beta_end && df.beta_end < 1,
+       "flow.diffusion needs 0 < beta_start <= beta_end < 1");
+  need(df.cosine_offset > 0 && df.max_beta > 0 && df.max_beta < 1,
+       "flow.diffusion needs cosine_offset > 0 and 0 < max_beta < 1");
+  need(df.eta >= 0 && df.eta <= 1, "flow.diffusion.eta must be in [0, 1]");
+  need(f.objective != "diffusion" || f.sample_steps <= df.train_steps,
+       "flow.sample_steps must be <= flow.diffusion.train_steps when flow.objective is \"diffusion\"");
 }
 
 inline TrainConfig parse_config(const nlohmann::json& j) {

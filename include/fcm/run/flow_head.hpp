@@ -6,12 +6,14 @@
 #include "fcm/core/abi.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
+#include "fcm/flow/diffusion.hpp"
 #include "fcm/flow/flow_matching.hpp"
 #include "fcm/flow/transformer.hpp"
 #include "fcm/run/config.hpp"
 #include "fcm/text/vocabulary.hpp"
 #include "fcm/text/word_encoder.hpp"
 
+#include <concepts>
 #include <string>
 #include <utility>
 #include <vector>
@@ -52,6 +54,51 @@ inline FlowMatchingConfig flow_matching_config(const FlowStageConfig& f) {
   else m.time = UniformTime{};
   return m;
 }
+
+// Table 4's diffusion head with the run's schedule and prediction; steps and guidance as flow_matching_config.
+inline DiffusionConfig diffusion_config(const FlowStageConfig& f) {
+  const DiffusionStageConfig& d = f.diffusion;
+  DiffusionConfig c;
+  c.train_steps = static_cast<int>(d.train_steps);
+  c.schedule = d.schedule;
+  c.beta_start = d.beta_start;
+  c.beta_end = d.beta_end;
+  c.cosine_offset = d.cosine_offset;
+  c.max_beta = d.max_beta;
+  c.prediction = d.prediction;
+  c.sampler = d.sampler;
+  c.eta = d.eta;
+  c.steps = static_cast<int>(f.sample_steps);
+  c.cfg_scale = f.cfg_scale;
+  c.cfg = f.cfg_scale != 1.0;
+  c.p_uncond = f.p_uncond;
+  return c;
+}
+
+// How stage 3's trainer and fcm::Model build a generator G from a run's "flow" section (its sample_steps
+// and cfg_scale already set to the call's). The library's generators are specialised here; a generator of
+// your own provides `static G from_run(const fcm::run::FlowStageConfig&)` or specialises this.
+template <class G>
+struct generator_factory {
+  static G make(const FlowStageConfig& f)
+    requires requires { { G::from_run(f) } -> std::same_as<G>; }
+  {
+    return G::from_run(f);
+  }
+};
+template <class S>
+struct generator_factory<FlowMatching<S>> {
+  static FlowMatching<S> make(const FlowStageConfig& f) { return FlowMatching<S>(flow_matching_config(f)); }
+};
+template <class T>
+struct generator_factory<Diffusion<T>> {
+  static Diffusion<T> make(const FlowStageConfig& f) { return Diffusion<T>(diffusion_config(f)); }
+};
+
+template <class G>
+concept GeneratorFromRun = requires(const FlowStageConfig& f) {
+  { generator_factory<G>::make(f) } -> std::same_as<G>;
+};
 
 // The text encoder's vocabulary from training captions, with the stage's token limits.
 inline text::Vocabulary build_vocabulary(const std::vector<std::string>& captions, const FlowStageConfig& f) {

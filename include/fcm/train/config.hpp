@@ -7,8 +7,8 @@
 
 namespace fcm::inline FCM_ABI::train {
 
-using run::DataConfig, run::DistillConfig, run::FlowBlockKind, run::FlowStageConfig, run::LogConfig,
-    run::LossConfig, run::ModelConfig, run::OptimConfig, run::RepresentationKind, run::TextModelConfig,
+using run::DataConfig, run::DiffusionStageConfig, run::DistillConfig, run::FlowStageConfig, run::LogConfig,
+    run::LossConfig, run::ModelConfig, run::OptimConfig, run::TextModelConfig,
     run::TrainConfig;
 using run::load_config, run::parse_config, run::parse_config_text, run::to_json, run::to_string, run::validate;
 

@@ -3,17 +3,20 @@
 //
 //   z1      = (E(x) through the representation, evaluation mode - latent_mean) / latent_std   [B*n, z_dim]
 //   text    = WordTextEncoder(caption)                                                     [B*L, text_dim]
-//   pair    = FlowMatching::training_pair(z1, text): z_t = t z1 + (1 - t) z0, u = z1 - z0, t ~ policy,
+//   pair    = G::training_pair(z1, text), G the generator (flow.objective):
+//             FlowMatching: z_t = t z1 + (1 - t) z0, u = z1 - z0, t ~ policy;
+//             Diffusion (Table 4): x_k = sqrt(abar_k) z1 + sqrt(1 - abar_k) eps, target eps or v, k ~ U{0..K-1};
 //             each sample's text zeroed with probability p_uncond (the unconditional branch of CFG)
-//   loss    = masked MSE(v_theta(z_t, t, text), u); gradients into the flow transformer and, through the
-//             memory and the pooled condition, into the text encoder (not for zeroed samples)
+//   loss    = G::loss: masked MSE(net(input, t, text), target); gradients into the flow transformer and,
+//             through the memory and the pooled condition, into the text encoder (not for zeroed samples)
 //
 // latent_mean / latent_std: per-dimension statistics of z over the training clips, computed once when
 // stage 3 starts and stored in the head (non-trainable), so that the flow works on unit-scale targets
 // whatever the representation's scale (MLD scales its latents for the same reason).
 //
 // The loop is stages 1-2's TrainLoop (train/trainer.hpp). Checkpoint directory (stage3/): model.safetensors
-// (the head: "text.*", "flow.*", latent statistics; metadata also block, objective), optimizer.safetensors,
+// (the head: "text.*", "flow.*", latent statistics; metadata also block and objective, the component names
+// of the block and of G, which fcm::Model checks), optimizer.safetensors,
 // vocabulary.json (the text encoder's words: needed to rebuild it before loading), log.csv.
 #pragma once
 
@@ -24,10 +27,13 @@
 #include "fcm/data/hash.hpp"
 #include "fcm/data/humanml3d.hpp"
 #include "fcm/flow/blocks.hpp"
+#include "fcm/flow/concepts.hpp"
+#include "fcm/flow/diffusion.hpp"
 #include "fcm/flow/flow_matching.hpp"
 #include "fcm/flow/solver.hpp"
 #include "fcm/flow/transformer.hpp"
 #include "fcm/io/checkpoint.hpp"
+#include "fcm/run/components.hpp"
 #include "fcm/train/autoencoder.hpp"
 #include "fcm/train/config.hpp"
 #include "fcm/train/flow_head.hpp"
@@ -42,6 +48,7 @@
 #include <ostream>
 #include <sstream>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 namespace fcm::inline FCM_ABI::train {
@@ -110,8 +117,11 @@ inline std::string csv_row(const FlowStepRecord& r) {
   return o.str();
 }
 
-template <class Block, class Source>
-class FlowTrainer : public TrainLoop<FlowTrainer<Block, Source>, typename FlowHead<Block>::T, Source, FlowStepRecord> {
+// G: the generator the head is trained for (FlowMatching<Euler<T>> = the paper's; any solver trains the
+// same head, so the solver is only the sampler's choice), built from cfg.flow by run::generator_factory.
+template <class Block, class Source, class G = FlowMatching<Euler<typename FlowHead<Block>::T>>>
+class FlowTrainer
+    : public TrainLoop<FlowTrainer<Block, Source, G>, typename FlowHead<Block>::T, Source, FlowStepRecord> {
   using Loop = TrainLoop<FlowTrainer, typename FlowHead<Block>::T, Source, FlowStepRecord>;
   friend Loop;
   using Loop::cfg_;
@@ -119,6 +129,12 @@ class FlowTrainer : public TrainLoop<FlowTrainer<Block, Source>, typename FlowHe
  public:
   using Head = FlowHead<Block>;
   using T = typename Head::T;
+  using Generator = G;
+  static_assert(check_trainable_generator<G>());
+  static_assert(run::GeneratorFromRun<G>,
+                "fcm::train::FlowTrainer: the generator needs `static G from_run(const fcm::run::FlowStageConfig&)` "
+                "or a specialisation of fcm::run::generator_factory<G> (fcm/run/flow_head.hpp)");
+  static_assert(std::is_same_v<typename G::Scalar, T>, "fcm::train::FlowTrainer: the generator's Scalar must be the head's");
 
   // encode: the frozen stage 1/2 representation (frozen_encoder(autoencoder)); train / heldout batchers over
   // the representation's normaliser (heldout may be nullptr). All must outlive the trainer. The head's latent
@@ -129,7 +145,13 @@ class FlowTrainer : public TrainLoop<FlowTrainer<Block, Source>, typename FlowHe
         encode_(std::move(encode)),
         head_(head),
         heldout_(heldout),
-        fm_(flow_matching_config(cfg.flow)) {
+        gen_(run::generator_factory<G>::make(cfg.flow)) {
+    if (cfg.flow.objective != run::name_of<G>())
+      throw ConfigError("FlowTrainer: the config's flow.objective is '" + cfg.flow.objective + "', this trainer's generator is '" +
+                        std::string(run::name_of<G>()) + "'");
+    if (cfg.flow.block != run::name_of<Block>())
+      throw ConfigError("FlowTrainer: the config's flow.block is '" + cfg.flow.block + "', this trainer's block is '" +
+                        std::string(run::name_of<Block>()) + "'");
     if (head.latent_dim() != cfg.model.z_dim())
       throw ShapeError("FlowTrainer: the head's latent_dim " + std::to_string(head.latent_dim()) +
                        " differs from the representation's z_dim " + std::to_string(cfg.model.z_dim()));
@@ -147,7 +169,7 @@ class FlowTrainer : public TrainLoop<FlowTrainer<Block, Source>, typename FlowHe
     if (!heldout_) throw std::logic_error("FlowTrainer::heldout_loss: no held-out batcher");
     FlowStageConfig f = cfg_.flow;
     f.p_uncond = 0.0;
-    const FlowMatching<Euler<T>> fm(flow_matching_config(f));
+    const G gen = run::generator_factory<G>::make(f);
     const auto plan = heldout_->plan(0);
     const size_t n = std::min(plan.size(), static_cast<size_t>(cfg_.flow.eval_batches));
     if (n == 0) throw ConfigError("FlowTrainer: the held-out data gives no batch");
@@ -158,10 +180,10 @@ class FlowTrainer : public TrainLoop<FlowTrainer<Block, Source>, typename FlowHe
       Rng rng(data::seed_of(cfg_.seed, 0x6576616cULL, k));
       const auto [z1, lat] = targets(b);
       const text::TextFeatures<T> txt = head_.text_encoder().forward(b.captions, nullptr, nullptr);
-      const TrainingPair<T> pair = fm.training_pair(z1, lat, txt.features, txt.pad, rng);
+      const TrainingPair<T> pair = gen.training_pair(z1, lat, txt.features, txt.pad, rng);
       const Matrix<T> v = head_.network().forward(pair.input, lat, pair.t, pair.text, txt.pad, nullptr, nullptr);
       const Index r = lat.valid_rows();
-      total += static_cast<double>(fm.loss(v, pair, lat).value) * static_cast<double>(r);
+      total += static_cast<double>(gen.loss(v, pair, lat).value) * static_cast<double>(r);
       rows += r;
     }
     return total / static_cast<double>(rows);
@@ -178,10 +200,10 @@ class FlowTrainer : public TrainLoop<FlowTrainer<Block, Source>, typename FlowHe
     const auto [z1, lat] = targets(batch);
     typename text::WordTextEncoder<T>::Context tctx;
     const text::TextFeatures<T> txt = head_.text_encoder().forward(batch.captions, &rng, &tctx);
-    const TrainingPair<T> pair = fm_.training_pair(z1, lat, txt.features, txt.pad, rng);
+    const TrainingPair<T> pair = gen_.training_pair(z1, lat, txt.features, txt.pad, rng);
     typename Head::Network::Context nctx;
     const Matrix<T> v = head_.network().forward(pair.input, lat, pair.t, pair.text, txt.pad, &rng, &nctx);
-    const Loss<T> l = fm_.loss(v, pair, lat);
+    const Loss<T> l = gen_.loss(v, pair, lat);
     auto g = head_.network().backward(nctx, l.grad);
     for (Index b = 0; b < txt.pad.batch; ++b)  // a zeroed (unconditional) sample's text was a constant
       if (pair.dropped[static_cast<size_t>(b)]) g.dtext.middleRows(b * txt.pad.time, txt.pad.time).setZero();
@@ -206,8 +228,8 @@ class FlowTrainer : public TrainLoop<FlowTrainer<Block, Source>, typename FlowHe
   }
 
   void add_metadata(std::map<std::string, std::string>& meta) const {
-    meta["block"] = to_string(cfg_.flow.block);
-    meta["objective"] = "flow_matching";
+    meta["block"] = std::string(run::name_of<Block>());
+    meta["objective"] = std::string(run::name_of<G>());
   }
   // The vocabulary never changes, so it needs no step check.
   void save_own_files(const std::filesystem::path& dir, const ModuleSaveOptions&) {
@@ -217,7 +239,7 @@ class FlowTrainer : public TrainLoop<FlowTrainer<Block, Source>, typename FlowHe
   LatentEncoder<T> encode_;
   Head& head_;
   const data::Batcher<Source>* heldout_;
-  FlowMatching<Euler<T>> fm_;
+  G gen_;
 };
 
 }  // namespace fcm::train
