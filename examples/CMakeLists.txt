@@ -1,11 +1,12 @@
 # The flowcomotion command-line tool (convert, view, train, reconstruct, evaluate, generate, check-prompts,
-# prepare-dataset, train-evaluator, evaluate-generation),
+# prepare-dataset, train-evaluator, evaluate-generation, variants),
 # the two library examples, and their end-to-end tests.
 find_package(CLI11 2.1 REQUIRED CONFIG)
 
 # One source file per command (cli/main.cpp lists them); what they share is in cli/common.{hpp,cpp}.
 add_executable(flowcomotion cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
-  cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp cli/prepare_dataset.cpp cli/evaluation.cpp)
+  cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp cli/prepare_dataset.cpp cli/evaluation.cpp
+  cli/variant_configs.cpp)
 target_link_libraries(flowcomotion PRIVATE fcm::fcm fcm_build_flags CLI11::CLI11)
 # Compiled as two unity translation units, one per core: each command file alone re-parses CLI11, Eigen and
 # most of fcm, which made ten separate files cost ~4x the compile time of one. The files stay separate to read.
@@ -13,13 +14,14 @@ set_target_properties(flowcomotion PROPERTIES UNITY_BUILD ON UNITY_BUILD_MODE GR
 set_source_files_properties(cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
   cli/evaluation.cpp PROPERTIES UNITY_GROUP tool_a)
 set_source_files_properties(cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp
-  cli/prepare_dataset.cpp PROPERTIES UNITY_GROUP tool_b)
+  cli/prepare_dataset.cpp cli/variant_configs.cpp PROPERTIES UNITY_GROUP tool_b)
 target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_VERSION="${PROJECT_VERSION}"
   FCM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/flowcomotion-small")
 install(TARGETS flowcomotion RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 
-# minimal_generate: a motion from text in ~20 lines; variants: one prompt through several compile-time models.
-foreach(example minimal_generate variants)
+# minimal_generate: a motion from text in ~20 lines; variants: one prompt through several compile-time models;
+# custom_component: a coupling and a solver of one's own, trained and sampled through the open slots.
+foreach(example minimal_generate variants custom_component)
   add_executable(${example} ${example}.cpp)
   target_link_libraries(${example} PRIVATE fcm::fcm fcm_build_flags)
 endforeach()
@@ -64,4 +66,8 @@ if(FCM_BUILD_TESTS)
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/test_evaluate_generation.py
       --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
   set_tests_properties(cli_evaluate_generation PROPERTIES TIMEOUT 600)
+  # A coupling and a solver of one's own: gradient-checked, trained (stages 1 and 3) and sampled through Model.
+  add_test(NAME example_custom_component
+    COMMAND custom_component --data ${FCM_DATA_DIR} --out ${CMAKE_CURRENT_BINARY_DIR}/custom-component-run --steps 30)
+  set_tests_properties(example_custom_component PROPERTIES TIMEOUT 300)
 endif()

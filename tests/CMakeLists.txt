@@ -33,14 +33,16 @@ add_test(NAME package_consumer
     -P ${CMAKE_CURRENT_SOURCE_DIR}/consumer/run_consumer_test.cmake)
 
 # Compile-failure tests (Eigen's failtest idea): each file must compile as is, and must fail to compile
-# with -DFCM_SHOULD_FAIL, printing the library's own message (the regular expression).
+# with -DFCM_SHOULD_FAIL with exactly one error, the library's own message (the regular expression).
 function(fcm_add_failtest name message)
   set(src ${CMAKE_CURRENT_SOURCE_DIR}/failtest/${name}.cpp)
   get_target_property(eigen_inc Eigen3::Eigen INTERFACE_INCLUDE_DIRECTORIES)
   set(cmd ${CMAKE_CXX_COMPILER} -std=c++20 -fsyntax-only -I${PROJECT_SOURCE_DIR}/include -I${eigen_inc} ${src})
   add_test(NAME failtest_${name}_ok COMMAND ${cmd})
-  add_test(NAME failtest_${name}_ko COMMAND ${cmd} -DFCM_SHOULD_FAIL)
-  set_tests_properties(failtest_${name}_ko PROPERTIES PASS_REGULAR_EXPRESSION "${message}")
+  string(REPLACE ";" "|" cmd_arg "${cmd};-DFCM_SHOULD_FAIL")  # one argument; the script splits it again
+  add_test(NAME failtest_${name}_ko
+    COMMAND ${CMAKE_COMMAND} "-DCMD=${cmd_arg}" "-DMESSAGE=${message}"
+      -P ${CMAKE_CURRENT_SOURCE_DIR}/failtest/expect_one_error.cmake)
 endfunction()
 fcm_add_failtest(not_a_module "this type is not a module: it must provide")
 
@@ -62,6 +64,11 @@ endif()
 add_test(NAME catch_test_names_are_safe
   COMMAND sh -c "! '$<TARGET_FILE:fcm_tests>' --list-test-names-only | grep -n '[][;]'")
 fcm_add_failtest(bad_quantizer "fcm::Hybrid: the Quantizer slot needs backward.ctx, dz_q, commit_weight.")
+# One per slot contract: each names the first missing member in one sentence (and prints no other error).
+fcm_add_failtest(bad_solver "the Solver needs `static constexpr const char\\* name`")
+fcm_add_failtest(bad_flow_block "fcm::FlowBlock: the block needs the sampling path")
+fcm_add_failtest(bad_generator "fcm::Generator: the generator needs")
+fcm_add_failtest(unnamed_component "fcm::run::component_name<X> has no `value` for this type")
 
 # Two translation units built with different flags (one with OpenMP, one without) in one program: each gets
 # its own fcm symbols through the ABI namespace (include/fcm/core/abi.hpp). Not linked to fcm_build_flags,

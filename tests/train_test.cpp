@@ -110,7 +110,10 @@ TEST_CASE("train config: paper defaults, strict keys, round trip", "[train][conf
   CHECK_THROWS_WITH(parse_config_text(R"({"distill": {"crop_min": 0.8}})"), Catch::Contains("crop_min"));
   CHECK_THROWS_WITH(parse_config_text(R"({"distill": {"views": 3}})"), Catch::Contains("unknown key 'distill.views'"));
   CHECK_THROWS_WITH(parse_config_text(R"({"model": {"layers": "six"}})"), Catch::Contains("model.layers"));
-  CHECK_THROWS_WITH(parse_config_text(R"({"representation": "both"})"), Catch::Contains("both"));
+  // Component names are open (components.hpp): any well-formed name parses; a malformed one is named.
+  CHECK(parse_config_text(R"({"representation": "both"})").representation == "both");
+  CHECK_THROWS_WITH(parse_config_text(R"({"representation": "Hybrid Orbit"})"), Catch::Contains("representation 'Hybrid Orbit'"));
+  CHECK_THROWS_WITH(parse_config_text(R"({"representation": 3})"), Catch::Contains("representation"));
   CHECK_THROWS_WITH(parse_config_text("{"), Catch::Contains("not valid JSON"));
 
   const TrainConfig t = tiny_config();

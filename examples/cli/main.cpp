@@ -30,6 +30,7 @@
 namespace fcm_cli {
 void add_prepare_dataset(CLI::App& app);  // prepare_dataset.cpp (declared here: common.hpp lists the others)
 void add_train_evaluator(CLI::App& app);      // evaluation.cpp
+void add_variants(CLI::App& app);             // variant_configs.cpp
 void add_evaluate_generation(CLI::App& app);  // evaluation.cpp
 }  // namespace fcm_cli
 
@@ -63,7 +64,7 @@ int main(int argc, char** argv) {
   for (void (*add)(CLI::App&) : {fcm_cli::add_convert, fcm_cli::add_view, fcm_cli::add_train, fcm_cli::add_reconstruct,
                                  fcm_cli::add_evaluate, fcm_cli::add_generate, fcm_cli::add_check_prompts,
                                  fcm_cli::add_prepare_dataset, fcm_cli::add_train_evaluator,
-                                 fcm_cli::add_evaluate_generation})
+                                 fcm_cli::add_evaluate_generation, fcm_cli::add_variants})
     add(app);
   const std::vector<CLI::App*> commands = app.get_subcommands([](CLI::App*) { return true; });
 

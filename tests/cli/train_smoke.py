@@ -112,6 +112,25 @@ with tempfile.TemporaryDirectory() as tmp:
     p = run("generate", "--model", dout, "--text", "a person walks", "--solver", "heun", "--out", gd + "2.npy", want=2)
     if "diffusion" not in p.stderr or os.path.exists(gd + "2.npy"):
         failures.append(f"an ODE solver for a diffusion head should be refused: {p.stderr!r}")
+    # The ablation list: every variant's name, and one's config written from a base config.
+    p = run("variants", "--json")
+    listed = json.loads(p.stdout) if p.returncode == 0 else []
+    names = [v["name"] for v in listed]
+    for want in ("hybrid-orbit-flow_matching", "latent-orbit-flow_matching", "token-orbit-flow_matching",
+                 "concat-orbit-flow_matching", "hybrid-nova-flow_matching", "hybrid-orbit-diffusion",
+                 "latent-orbit-diffusion"):
+        if want not in names:
+            failures.append(f"variants: {want} missing from {names}")
+    vcfg = os.path.join(tmp, "variant.json")
+    run("variants", "--config", cfg3_path, "--variant", "latent-orbit-diffusion", "--seed", "9", "--out", vcfg)
+    v = json.load(open(vcfg)) if os.path.exists(vcfg) else {}
+    base_model = json.load(open(cfg3_path))["model"]
+    if (v.get("representation"), v.get("seed"), v.get("flow", {}).get("objective"), v.get("flow", {}).get("block")) != \
+            ("latent", 9, "diffusion", "orbit") or any(v["model"][k] != x for k, x in base_model.items()):
+        failures.append(f"variants --config: {v.get('representation')}, {v.get('seed')}, {v.get('flow', {}).get('objective')}")
+    p = run("variants", "--config", cfg3_path, "--variant", "hybrid-comet", "--out", vcfg + "2.json", want=2)
+    if "hybrid-orbit-flow_matching" not in p.stderr or os.path.exists(vcfg + "2.json"):
+        failures.append(f"variants with an unknown name: {p.stderr!r}")
     # A representation name this program was not built with is refused before anything is written.
     badr = dict(cfg, representation="comet")
     badr_path = os.path.join(tmp, "badr.json")

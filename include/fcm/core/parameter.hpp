@@ -84,7 +84,7 @@ void for_each_parameter(M& module, F&& f, const std::string& prefix = "") {
                 "fcm: this type is not a module: it must provide "
                 "`template <class F> void visit_parameters(F&& f, const std::string& prefix)` "
                 "calling f(name, Parameter<T>&) for each parameter (see docs/conventions.md)");
-  module.visit_parameters(f, prefix);
+  if constexpr (HasParameters<M, T>) module.visit_parameters(f, prefix);  // else only the sentence above
 }
 
 template <class T, class M>

@@ -434,11 +434,20 @@ class FlowMatching : public detail::Generator<FlowMatching<S>, typename detail::
     solver_.reserve(z.rows(), z.cols());
     return detail::guided_sampling(
         model, text, text_pad, pad, std::move(z), cfg_, std::span<const T>(stage_times()), grid_.steps(),
-        solver_.buffers(), [&](auto& guided, Matrix<T>& state, int i) { grid_step(solver_, guided, state, grid_, i); },
+        solver_buffers(), [&](auto& guided, Matrix<T>& state, int i) { grid_step(solver_, guided, state, grid_, i); },
         std::forward<OnStep>(on_step));
   }
 
  private:
+  // The solver's stage matrices for on_step's report of every matrix sampling writes into, when the solver
+  // exposes them (the library's do; a solver of one's own need not).
+  auto solver_buffers() const {
+    if constexpr (requires { solver_.buffers(); })
+      return solver_.buffers();
+    else
+      return std::array<const Matrix<T>*, 0>{};
+  }
+
   // Every t the solver passes to the model over the grid, in float exactly as step() computes it: found by
   // a dry run of a fresh solver on a 1 x 1 state with a zero velocity that records its times.
   std::vector<T> stage_times() const {

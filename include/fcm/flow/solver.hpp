@@ -11,6 +11,11 @@
 //   Heun      order 2, 2 evaluations: z += h/2 (k1 + f(z + h k1, t + h))     (explicit trapezoid)
 //   RK4       order 4, 4 evaluations: z += h/6 (k1 + 2 k2 + 2 k3 + k4)       (classical Runge-Kutta)
 // with k1 = f(z, t). The flow head integrates t = 0 (noise) -> 1 (data); the paper uses 40 Euler steps.
+//
+// The Solver contract (the concept below; a solver of one's own, e.g. examples/custom_component.cpp's
+// Ralston, needs only this): `using Scalar`, `static constexpr int order, evaluations`, `static constexpr
+// const char* name`, reserve(rows, cols), step(f, z, t, h). Optional: buffers(), its stage matrices, which
+// FlowMatching then reports to a progress callback with the others (the allocation tests use it).
 #pragma once
 
 #include "fcm/core/abi.hpp"
