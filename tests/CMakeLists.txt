@@ -69,6 +69,7 @@ fcm_add_failtest(bad_solver "the Solver needs `static constexpr const char\\* na
 fcm_add_failtest(bad_flow_block "fcm::FlowBlock: the block needs the sampling path")
 fcm_add_failtest(bad_generator "fcm::Generator: the generator needs")
 fcm_add_failtest(unnamed_component "fcm::run::component_name<X> has no `value` for this type")
+fcm_add_failtest(bad_text_encoder "fcm::TextEncoder: the encoder must provide `Index dim\\(\\) const`")
 
 # Two translation units built with different flags (one with OpenMP, one without) in one program: each gets
 # its own fcm symbols through the ABI namespace (include/fcm/core/abi.hpp). Not linked to fcm_build_flags,

@@ -4,8 +4,11 @@
 
 #include "fcm/data/bandai.hpp"
 #include "fcm/train/config.hpp"
+#include "fcm/io/atomic_file.hpp"
+#include "fcm/model.hpp"
 #include "fcm/train/flow_stage.hpp"
 #include "support/paths.hpp"
+#include "support/temp_dir.hpp"
 #include "support/tiny_config.hpp"
 
 #include <filesystem>
@@ -17,6 +20,34 @@
 namespace fs = std::filesystem;
 using namespace fcm;
 using namespace fcm::train;
+
+// A text encoder of one's own: the word encoder's features, frozen (no parameters, an empty backward), as a
+// pretrained encoder kept fixed would be; its files in stage3/ are its vocabulary and its own weights.
+struct FrozenWords {
+  using Scalar = float;
+  struct Context {};
+  explicit FrozenWords(text::WordTextEncoder<float> e) : enc(std::move(e)) {}
+  text::TextFeatures<float> encode(const std::vector<std::string>& c) const { return enc.encode(c); }
+  text::TextFeatures<float> forward(const std::vector<std::string>& c, Rng*, Context*) const { return enc.encode(c); }
+  void backward(const Context&, const Matrix<float>&) {}
+  Index dim() const { return enc.dim(); }
+  template <class F>
+  void visit_parameters(F&&, const std::string& = "") {}
+  static FrozenWords from_run(const fs::path& dir, const run::FlowStageConfig& f) {
+    FrozenWords w(text::WordTextEncoder<float>(text::Vocabulary::load(dir / "vocabulary.json"), run::word_encoder_config(f)));
+    load_module<float>(dir / "frozen_text.safetensors", w.enc);
+    return w;
+  }
+  void save_files(const fs::path& dir) const {
+    enc.vocabulary().save(dir / "vocabulary.json");
+    save_module<float>(dir / "frozen_text.safetensors", const_cast<text::WordTextEncoder<float>&>(enc));
+  }
+  text::WordTextEncoder<float> enc;
+};
+template <>
+struct fcm::run::component_name<FrozenWords> {
+  static constexpr std::string_view value = "frozen_words";
+};
 
 namespace {
 
@@ -262,6 +293,49 @@ TEST_CASE("stage 3 trains a diffusion head with the run's schedule and predictio
   CHECK(meta.at("objective") == "diffusion");
   CHECK(meta.at("block") == "orbit");
   fs::remove_all(dir);
+}
+
+TEST_CASE("stage 3 trains a head over a text encoder of one's own, and Model samples the run with it",
+          "[train][flow][text]") {
+  Setup s;
+  text::WordTextEncoder<float> words(s.vocab, word_encoder_config(s.cfg.flow));
+  initialize<float>(words, 8);
+  using FrozenHead = FlowHead<OrbitBlock<float>, FrozenWords>;
+  FrozenHead head(FrozenWords(words), s.cfg.flow, s.cfg.model.z_dim());
+  initialize<float>(head, 3);  // visits the flow network only: the frozen encoder has no parameters
+  head.set_latent_statistics(s.stats.first, s.stats.second);
+  const text::TextFeatures<float> before = head.text_encoder().encode({"a person walks forward"});
+  FlowTrainer<OrbitBlock<float>, data::BandaiDataset, FlowMatching<Euler<float>>, FrozenWords> tr(
+      s.cfg, frozen_encoder(s.rep), head, s.train);
+  double first = 0, last = 0;
+  for (int k = 0; k < 60; ++k) {
+    last = tr.train_step().loss;
+    if (k == 0) first = last;
+  }
+  CHECK(last < first);
+  CHECK(head.text_encoder().encode({"a person walks forward"}).features == before.features);  // frozen
+
+  // A run directory: the representation, the head and the encoder's own files; Model loads it with the type.
+  fcm::test::TempDir tmp("fcm-flow-text");
+  const fs::path dir = tmp.path;
+  write_file_atomically(dir / "config.json", to_json(s.cfg).dump(2) + "\n");
+  const fs::path h = fcm::test::data_dir() / "humanml3d";
+  for (const char* f : {"Mean.npy", "Std.npy"}) fs::copy_file(h / f, dir / f);
+  fs::create_directories(dir / "stage1");
+  save_module<float>(dir / "stage1" / "model.safetensors", s.rep);
+  tr.save(dir / "stage3");
+  write_file_atomically(dir / "stage3" / "config.json", to_json(s.cfg).dump(2) + "\n");
+  CHECK(fs::exists(dir / "stage3" / "frozen_text.safetensors"));
+  using FrozenModel = Model<HybridRepr<float>, OrbitBlock<float>, FlowMatching<Euler<float>>, FrozenWords>;
+  const FrozenModel m = FrozenModel::load(dir);
+  CHECK(m.head().text_encoder().encode({"a person walks forward"}).features == before.features);
+  CHECK(m.generate("a person walks forward", 16, 1).joints.allFinite());
+  // The paper's word-encoder model refuses the run, naming both encoders.
+  CHECK_THROWS_WITH(PaperOrbit::load(dir), Catch::Contains("'frozen_words'") && Catch::Contains("'word'"));
+  // The encoder's width must be the flow's text input.
+  run::FlowStageConfig wide = s.cfg.flow;
+  wide.text.dim += 8;
+  CHECK_THROWS_WITH(FrozenHead(FrozenWords(words), wide, s.cfg.model.z_dim()), Catch::Contains("text.dim"));
 }
 
 TEST_CASE("stage 3 resume from a checkpoint is bit-exact", "[train][flow][resume]") {

@@ -38,6 +38,7 @@
 #include "fcm/flow/flow_matching.hpp"
 #include "fcm/flow/solver.hpp"
 #include "fcm/io/checkpoint.hpp"
+#include "fcm/io/safetensors.hpp"
 #include "fcm/motion/features.hpp"
 #include "fcm/repr/concepts.hpp"
 #include "fcm/repr/representation.hpp"
@@ -48,6 +49,7 @@
 #include "fcm/run/flow_head.hpp"
 #include "fcm/run/components.hpp"
 #include "fcm/text/vocabulary.hpp"
+#include "fcm/text/word_encoder.hpp"
 
 #include <algorithm>
 #include <chrono>
@@ -55,6 +57,7 @@
 #include <cstdint>
 #include <filesystem>
 #include <functional>
+#include <map>
 #include <memory>
 #include <optional>
 #include <string>
@@ -132,7 +135,8 @@ inline double seconds_since(std::chrono::steady_clock::time_point t0) {
 
 }  // namespace model_detail
 
-template <class R, class Block, class Generator>
+template <class R, class Block, class Generator,
+          class Text = text::WordTextEncoder<typename detail::scalar_or<R, float>::type>>
 class Model {
   static_assert(check_generator<Generator>());
   static_assert(Representation<R, typename detail::scalar_or<R, float>::type>,
@@ -146,7 +150,8 @@ class Model {
   using Repr = R;
   using BlockType = Block;
   using GeneratorType = Generator;
-  using Head = run::FlowHead<Block>;
+  using TextEncoder = Text;
+  using Head = run::FlowHead<Block, Text>;
   using Request = GenerateRequest;
   using Options = GenerateOptions;
   static_assert(std::is_same_v<Scalar, typename Block::Scalar> && std::is_same_v<Scalar, typename Traits::Scalar>,
@@ -185,7 +190,7 @@ class Model {
     run::require_file(dir, ae_file, "neither stage2/ nor stage1/ holds a trained representation");
     run::require_file(dir, run::kMeanFile);
     run::require_file(dir, run::kStdFile);
-    run::require_file(dir, run::stage_file(3, run::kVocabularyFile));
+    if constexpr (std::is_same_v<Text, text::WordTextEncoder<Scalar>>) run::require_file(dir, run::stage_file(3, run::kVocabularyFile));
     run::require_file(dir, head_file, "stage 3 has not been trained: flowcomotion train --stage 3");
 
     Model m;
@@ -196,20 +201,38 @@ class Model {
     m.norm_ = std::make_unique<motion::Normalizer>(run::load_normalizer(dir, recorded.data.feat_bias));
     m.ae_ = std::make_unique<run::Autoencoder<R>>(cfg.model);
     load_module<Scalar>(m.ae_file_, *m.ae_);
-    m.head_ = std::make_unique<Head>(text::Vocabulary::load(dir / run::stage_file(3, run::kVocabularyFile)), cfg.flow,
+    m.head_ = std::make_unique<Head>(run::text_encoder_files<Text>::load(dir / run::stage_dir(3), cfg.flow), cfg.flow,
                                      cfg.model.z_dim());
-    const auto meta = load_module<Scalar>(dir / head_file, *m.head_);
-    const auto block = meta.find("block");
-    if (block != meta.end() && block->second != cfg.flow.block)
-      throw FormatError("checkpoint '" + (dir / head_file).string() + "': metadata block '" + block->second +
-                        "' differs from stage3/config.json's flow.block '" + cfg.flow.block + "'");
-    // Heads trained before the objective was recorded were all flow matching.
-    const auto obj = meta.find("objective");
-    const std::string objective = obj == meta.end() ? "flow_matching" : obj->second;
-    if (objective != objective_name)
-      throw ConfigError("model directory '" + dir.string() + "': stage3/model.safetensors was trained with " +
-                        objective + ", this model type samples with " + Traits::name() +
-                        " (its metadata \"objective\" must be \"" + objective_name + "\")");
+    // The head's metadata records the components it was trained with: each must be this type's.
+    const auto check_metadata = [&](const std::map<std::string, std::string>& meta) {
+      const auto block = meta.find("block");
+      if (block != meta.end() && block->second != cfg.flow.block)
+        throw FormatError("checkpoint '" + (dir / head_file).string() + "': metadata block '" + block->second +
+                          "' differs from stage3/config.json's flow.block '" + cfg.flow.block + "'");
+      // Heads trained before the text encoder was recorded all used the word encoder.
+      const auto text_meta = meta.find("text_encoder");
+      const std::string trained_text = text_meta == meta.end() ? "word" : text_meta->second;
+      const std::string text_name(run::name_of<Text>());
+      if (trained_text != text_name)
+        throw ConfigError("model directory '" + dir.string() + "': stage3/model.safetensors was trained with text encoder '" +
+                          trained_text + "', this model type's is '" + text_name + "'");
+      // Heads trained before the objective was recorded were all flow matching.
+      const auto obj = meta.find("objective");
+      const std::string objective = obj == meta.end() ? "flow_matching" : obj->second;
+      if (objective != objective_name)
+        throw ConfigError("model directory '" + dir.string() + "': stage3/model.safetensors was trained with " +
+                          objective + ", this model type samples with " + Traits::name() +
+                          " (its metadata \"objective\" must be \"" + objective_name + "\")");
+    };
+    std::map<std::string, std::string> meta;
+    try {
+      meta = load_module<Scalar>(dir / head_file, *m.head_);
+    } catch (const FormatError&) {
+      // A head of another composition has other tensors; its metadata says which, when it records it.
+      check_metadata(read_safetensors(dir / head_file).metadata);
+      throw;
+    }
+    check_metadata(meta);
     m.head_->network().pin_weights();  // loaded for inference: one packed copy for every sample
     return m;
   }

@@ -17,6 +17,7 @@
 #include "fcm/flow/diffusion.hpp"
 #include "fcm/flow/flow_matching.hpp"
 #include "fcm/repr/representation.hpp"
+#include "fcm/text/word_encoder.hpp"
 
 #include <array>
 #include <concepts>
@@ -80,6 +81,12 @@ struct component_name<FlowMatching<S>> {
 template <class T>
 struct component_name<Diffusion<T>> {
   static constexpr std::string_view value = "diffusion";
+};
+
+// The paper's learned word-level text encoder (text/word_encoder.hpp).
+template <class T>
+struct component_name<text::WordTextEncoder<T>> {
+  static constexpr std::string_view value = "word";
 };
 
 // ---- the types a program compiled in, visited by name ----------------------------------------------------

@@ -10,11 +10,14 @@
 #include "fcm/flow/flow_matching.hpp"
 #include "fcm/flow/transformer.hpp"
 #include "fcm/run/config.hpp"
+#include "fcm/text/concepts.hpp"
 #include "fcm/text/vocabulary.hpp"
 #include "fcm/text/word_encoder.hpp"
 
 #include <concepts>
+#include <filesystem>
 #include <string>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -108,20 +111,63 @@ inline text::Vocabulary build_vocabulary(const std::vector<std::string>& caption
   return text::Vocabulary::build(captions, vc);
 }
 
+// How a head's text encoder is rebuilt from a run directory's stage3/ before its weights are loaded, and
+// which files stage 3 writes for it there. The library's word encoder keeps its vocabulary in
+// vocabulary.json; a text encoder of one's own provides `static Text from_run(const std::filesystem::path&
+// stage3_dir, const FlowStageConfig&)` and `void save_files(const std::filesystem::path& stage3_dir) const`,
+// or specialises this.
+template <class Text>
+struct text_encoder_files {
+  static Text load(const std::filesystem::path& stage_dir, const FlowStageConfig& f)
+    requires requires { { Text::from_run(stage_dir, f) } -> std::same_as<Text>; }
+  {
+    return Text::from_run(stage_dir, f);
+  }
+  static void save(const Text& text, const std::filesystem::path& stage_dir)
+    requires requires { text.save_files(stage_dir); }
+  {
+    text.save_files(stage_dir);
+  }
+};
+template <class T>
+struct text_encoder_files<text::WordTextEncoder<T>> {
+  static text::WordTextEncoder<T> load(const std::filesystem::path& stage_dir, const FlowStageConfig& f) {
+    return text::WordTextEncoder<T>(text::Vocabulary::load(stage_dir / "vocabulary.json"), word_encoder_config(f));
+  }
+  static void save(const text::WordTextEncoder<T>& text, const std::filesystem::path& stage_dir) {
+    text.vocabulary().save(stage_dir / "vocabulary.json");
+  }
+};
+
 // The learned part of stage 3: the text encoder, the velocity network and the latent statistics.
-template <class Block>
+// Text: any fcm::text::TrainableTextEncoder whose dim() is the flow's text.dim (the paper's learned word
+// encoder by default; a frozen one of one's own has an empty backward and no parameters).
+template <class Block, class Text = text::WordTextEncoder<typename FlowTransformer<Block>::Scalar>>
 class FlowHead {
+  static_assert(text::check_trainable_text_encoder<Text>());
+
  public:
   using Network = FlowTransformer<Block>;
   using T = typename Network::Scalar;
   using Scalar = T;
+  using TextEncoder = Text;
+  static_assert(std::is_same_v<typename Text::Scalar, T>, "fcm::run::FlowHead: the text encoder's Scalar must be the flow block's");
 
+  // The paper's learned word encoder over `vocab`, sized by f.text.
   FlowHead(text::Vocabulary vocab, const FlowStageConfig& f, Index latent_dim)
+    requires std::is_same_v<Text, text::WordTextEncoder<T>>
+      : FlowHead(Text(std::move(vocab), word_encoder_config(f)), f, latent_dim) {}
+
+  // Any text encoder; its dim() must be f.text.dim, the width the flow network's text input is built for.
+  FlowHead(Text text, const FlowStageConfig& f, Index latent_dim)
       : cfg_(f),
-        text_(std::move(vocab), word_encoder_config(f)),
+        text_(std::move(text)),
         net_(flow_transformer_config(f, latent_dim)),
         mean_("latent_mean", {1, latent_dim}, Init::zeros()),
         std_("latent_std", {1, latent_dim}, Init::ones()) {
+    if (text_.dim() != f.text.dim)
+      throw ShapeError("FlowHead: the text encoder's dim() is " + std::to_string(text_.dim()) +
+                       ", the flow's text.dim " + std::to_string(f.text.dim) + " (they must agree)");
     mean_.trainable = false;
     std_.trainable = false;
     std_.value.setOnes();
@@ -129,8 +175,8 @@ class FlowHead {
 
   const FlowStageConfig& config() const { return cfg_; }
   Index latent_dim() const { return mean_.value.cols(); }
-  const text::WordTextEncoder<T>& text_encoder() const { return text_; }
-  text::WordTextEncoder<T>& text_encoder() { return text_; }
+  const Text& text_encoder() const { return text_; }
+  Text& text_encoder() { return text_; }
   const Network& network() const { return net_; }
   Network& network() { return net_; }
 
@@ -163,7 +209,7 @@ class FlowHead {
 
  private:
   FlowStageConfig cfg_;
-  text::WordTextEncoder<T> text_;
+  Text text_;
   Network net_;
   Parameter<T> mean_, std_;
 };

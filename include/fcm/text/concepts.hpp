@@ -70,24 +70,25 @@ concept TrainableTextEncoder = TextEncoder<E> && detail::HasTextContext<E> && de
                                detail::HasTextBackward<E> && HasParameters<E, typename E::Scalar>;
 
 // static_assert(check_text_encoder<E>()) where a component takes a text encoder: each clause is tested in
-// turn and only the first one that fails prints its sentence.
+// turn and only the first one that fails prints its sentence. Always true, so that the caller's
+// static_assert adds no error of its own; use the concepts to test a type.
 template <class E>
 constexpr bool check_text_encoder() {
   if constexpr (!detail::HasTextScalar<E>) {
     static_assert(detail::HasTextScalar<E>,
                   "fcm::TextEncoder: the encoder must declare `using Scalar = float;` (or double), the scalar of "
                   "its features");
-    return false;
+    return true;  // the sentence above is the only error
   } else if constexpr (!detail::HasTextEncode<E>) {
     static_assert(detail::HasTextEncode<E>,
                   "fcm::TextEncoder: the encoder must provide `TextFeatures<Scalar> encode(const "
                   "std::vector<std::string>& captions) const` returning token features [B*L, dim] and their Padding");
-    return false;
+    return true;  // the sentence above is the only error
   } else if constexpr (!detail::HasTextDim<E>) {
     static_assert(detail::HasTextDim<E>,
                   "fcm::TextEncoder: the encoder must provide `Index dim() const`, the width of its features (the "
                   "flow head's text_dim)");
-    return false;
+    return true;  // the sentence above is the only error
   } else {
     return true;
   }
@@ -101,22 +102,22 @@ constexpr bool check_trainable_text_encoder() {
     static_assert(detail::HasTextContext<E>,
                   "fcm::TrainableTextEncoder: the encoder must declare a default-constructible `struct Context` "
                   "holding what its backward needs");
-    return false;
+    return true;  // the sentence above is the only error
   } else if constexpr (!detail::HasTextForward<E>) {
     static_assert(detail::HasTextForward<E>,
                   "fcm::TrainableTextEncoder: the encoder must provide `TextFeatures<Scalar> forward(const "
                   "std::vector<std::string>& captions, Rng* rng, Context* ctx) const`");
-    return false;
+    return true;  // the sentence above is the only error
   } else if constexpr (!detail::HasTextBackward<E>) {
     static_assert(detail::HasTextBackward<E>,
                   "fcm::TrainableTextEncoder: the encoder must provide `backward(const Context& ctx, const "
                   "Matrix<Scalar>& dfeatures)` adding to its parameter gradients");
-    return false;
+    return true;  // the sentence above is the only error
   } else if constexpr (!HasParameters<E, typename E::Scalar>) {
     static_assert(HasParameters<E, typename E::Scalar>,
                   "fcm::TrainableTextEncoder: the encoder must provide `template <class F> void visit_parameters(F&& "
                   "f, const std::string& prefix)` (an empty one when it has no parameters)");
-    return false;
+    return true;  // the sentence above is the only error
   } else {
     return true;
   }

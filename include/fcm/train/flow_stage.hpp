@@ -119,15 +119,17 @@ inline std::string csv_row(const FlowStepRecord& r) {
 
 // G: the generator the head is trained for (FlowMatching<Euler<T>> = the paper's; any solver trains the
 // same head, so the solver is only the sampler's choice), built from cfg.flow by run::generator_factory.
-template <class Block, class Source, class G = FlowMatching<Euler<typename FlowHead<Block>::T>>>
+// Text: the head's text encoder (run::FlowHead's; its files in stage3/ by run::text_encoder_files).
+template <class Block, class Source, class G = FlowMatching<Euler<typename FlowHead<Block>::T>>,
+          class Text = text::WordTextEncoder<typename FlowHead<Block>::T>>
 class FlowTrainer
-    : public TrainLoop<FlowTrainer<Block, Source, G>, typename FlowHead<Block>::T, Source, FlowStepRecord> {
+    : public TrainLoop<FlowTrainer<Block, Source, G, Text>, typename FlowHead<Block>::T, Source, FlowStepRecord> {
   using Loop = TrainLoop<FlowTrainer, typename FlowHead<Block>::T, Source, FlowStepRecord>;
   friend Loop;
   using Loop::cfg_;
 
  public:
-  using Head = FlowHead<Block>;
+  using Head = FlowHead<Block, Text>;
   using T = typename Head::T;
   using Generator = G;
   static_assert(check_trainable_generator<G>());
@@ -198,7 +200,7 @@ class FlowTrainer
 
   FlowStepRecord forward_backward(const data::Batch& batch, Rng& rng, std::int64_t) {
     const auto [z1, lat] = targets(batch);
-    typename text::WordTextEncoder<T>::Context tctx;
+    typename Text::Context tctx;
     const text::TextFeatures<T> txt = head_.text_encoder().forward(batch.captions, &rng, &tctx);
     const TrainingPair<T> pair = gen_.training_pair(z1, lat, txt.features, txt.pad, rng);
     typename Head::Network::Context nctx;
@@ -230,10 +232,11 @@ class FlowTrainer
   void add_metadata(std::map<std::string, std::string>& meta) const {
     meta["block"] = std::string(run::name_of<Block>());
     meta["objective"] = std::string(run::name_of<G>());
+    meta["text_encoder"] = std::string(run::name_of<Text>());
   }
-  // The vocabulary never changes, so it needs no step check.
+  // The text encoder's own files (the word encoder's vocabulary never changes, so it needs no step check).
   void save_own_files(const std::filesystem::path& dir, const ModuleSaveOptions&) {
-    head_.text_encoder().vocabulary().save(dir / "vocabulary.json");
+    run::text_encoder_files<Text>::save(head_.text_encoder(), dir);
   }
 
   LatentEncoder<T> encode_;
