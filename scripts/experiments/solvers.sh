@@ -25,10 +25,10 @@ mkdir -p "$out"
 [ -f "$hml/test.txt" ] || "$bin" prepare-dataset --preset bandai --source "$data" --out "$hml" 2> "$out/prepare.log"
 for row in $rows; do
   solver=${row%%:*} steps=${row##*:}
-  json="$out/$solver$steps.json"
+  json="$out/${solver}_$steps.json"
   [ -f "$json" ] && continue
   "$bin" evaluate-generation --model "$model" --evaluator "$here/models/t2m-evaluator-bandai" --data "$hml" \
     --split test --seed 0 --replications "${REPLICATIONS:-5}" --mm-captions "${MM_CAPTIONS:-20}" \
     --mm-repeats "${MM_REPEATS:-11}" --threads "${THREADS:-2}" --solver "$solver" --steps "$steps" \
-    --json "$json" --quiet > "$out/$solver$steps.txt"
+    --json "$json" --quiet > "$out/${solver}_$steps.txt"
 done

@@ -14,7 +14,7 @@ ORDER = {"euler": 0, "midpoint": 1, "heun": 2, "rk4": 3}
 EVALS = {"euler": 1, "midpoint": 2, "heun": 2, "rk4": 4}
 rows = []
 for f in glob.glob(os.path.join(sys.argv[1], "*.json")):
-    m = re.fullmatch(r"([a-z]+?)(\d+)\.json", os.path.basename(f))
+    m = re.fullmatch(r"([a-z0-9]+)_(\d+)\.json", os.path.basename(f))
     if not m or m.group(1) not in ORDER:
         continue
     j = json.load(open(f))
