@@ -100,9 +100,7 @@ namespace model_detail {
 // through run::generator_factory (fcm/run/flow_head.hpp), which a generator of your own also goes through.
 template <class G>
 struct GeneratorTraits {
-  static_assert(run::GeneratorFromRun<G>,
-                "fcm::Model: the Generator needs `static G from_run(const fcm::run::FlowStageConfig&)` or a "
-                "specialisation of fcm::run::generator_factory<G> (fcm/run/flow_head.hpp)");
+  static_assert(run::check_generator_from_run<G>());
   using Scalar = typename G::Scalar;
   static G make(run::FlowStageConfig f, int steps, double cfg_scale) {
     f.sample_steps = steps;
@@ -211,14 +209,14 @@ class Model {
                           "' differs from stage3/config.json's flow.block '" + cfg.flow.block + "'");
       // Heads trained before the text encoder was recorded all used the word encoder.
       const auto text_meta = meta.find("text_encoder");
-      const std::string trained_text = text_meta == meta.end() ? "word" : text_meta->second;
+      const std::string trained_text(text_meta == meta.end() ? run::name_of<text::WordTextEncoder<Scalar>>() : text_meta->second);
       const std::string text_name(run::name_of<Text>());
       if (trained_text != text_name)
         throw ConfigError("model directory '" + dir.string() + "': stage3/model.safetensors was trained with text encoder '" +
                           trained_text + "', this model type's is '" + text_name + "'");
       // Heads trained before the objective was recorded were all flow matching.
       const auto obj = meta.find("objective");
-      const std::string objective = obj == meta.end() ? "flow_matching" : obj->second;
+      const std::string objective(obj == meta.end() ? run::name_of<FlowMatching<Euler<Scalar>>>() : obj->second);
       if (objective != objective_name)
         throw ConfigError("model directory '" + dir.string() + "': stage3/model.safetensors was trained with " +
                           objective + ", this model type samples with " + Traits::name() +

@@ -115,14 +115,14 @@ constexpr bool contains_name(TypeList<X...>, std::string_view name) {
 
 namespace detail {
 template <class F, class X, class... Xs>
-decltype(auto) visit_named(std::string_view name, const std::string& what, F& f, TypeList<X, Xs...>) {
-  if (name == name_of<X>()) return f(std::type_identity<X>{});
+decltype(auto) visit_named(std::string_view name, F& f, TypeList<X, Xs...>) {
+  // The caller has checked that some type of the list has the name, so the last one is it.
   if constexpr (sizeof...(Xs) == 0)
-    throw ConfigError(what + " '" + std::string(name) + "' is not a type this program was built with (it knows " +
-                      names_text(TypeList<X>{}) + " and the others of its list); a type of your own loads through "
-                      "fcm::Model<R, Block, G> in your program, with fcm::run::component_name specialised for it");
+    return f(std::type_identity<X>{});
+  else if (name == name_of<X>())
+    return f(std::type_identity<X>{});
   else
-    return visit_named(name, what, f, TypeList<Xs...>{});
+    return visit_named(name, f, TypeList<Xs...>{});
 }
 }  // namespace detail
 
@@ -134,7 +134,7 @@ decltype(auto) visit_named(std::string_view name, const std::string& what, F&& f
     throw ConfigError(what + " '" + std::string(name) + "' is not a type this program was built with (expected " +
                       names_text(List{}) + "; a type of your own loads through fcm::Model<R, Block, G> in your "
                       "program, with fcm::run::component_name specialised for it)");
-  return detail::visit_named(name, what, f, List{});
+  return detail::visit_named(name, f, List{});
 }
 
 // The representation named `name` (config.json's "representation") over scalar T.

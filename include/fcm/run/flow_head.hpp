@@ -10,6 +10,7 @@
 #include "fcm/flow/flow_matching.hpp"
 #include "fcm/flow/transformer.hpp"
 #include "fcm/run/config.hpp"
+#include "fcm/run/directory.hpp"
 #include "fcm/text/concepts.hpp"
 #include "fcm/text/vocabulary.hpp"
 #include "fcm/text/word_encoder.hpp"
@@ -47,12 +48,19 @@ inline FlowTransformerConfig flow_transformer_config(const FlowStageConfig& f, I
   return c;
 }
 
+// The sampling and guidance settings both generators' configs share: steps, guidance scale (1 = off) and
+// the training-time condition dropout.
+template <class GeneratorConfig>
+void set_guidance(GeneratorConfig& c, const FlowStageConfig& f) {
+  c.steps = static_cast<int>(f.sample_steps);
+  c.cfg_scale = f.cfg_scale;
+  c.cfg = f.cfg_scale != 1.0;
+  c.p_uncond = f.p_uncond;
+}
+
 inline FlowMatchingConfig flow_matching_config(const FlowStageConfig& f) {
   FlowMatchingConfig m;
-  m.steps = static_cast<int>(f.sample_steps);
-  m.cfg_scale = f.cfg_scale;
-  m.cfg = f.cfg_scale != 1.0;
-  m.p_uncond = f.p_uncond;
+  set_guidance(m, f);
   if (f.time == "logit_normal") m.time = LogitNormalTime{f.logit_mean, f.logit_std};
   else m.time = UniformTime{};
   return m;
@@ -71,10 +79,7 @@ inline DiffusionConfig diffusion_config(const FlowStageConfig& f) {
   c.prediction = d.prediction;
   c.sampler = d.sampler;
   c.eta = d.eta;
-  c.steps = static_cast<int>(f.sample_steps);
-  c.cfg_scale = f.cfg_scale;
-  c.cfg = f.cfg_scale != 1.0;
-  c.p_uncond = f.p_uncond;
+  set_guidance(c, f);
   return c;
 }
 
@@ -102,6 +107,15 @@ template <class G>
 concept GeneratorFromRun = requires(const FlowStageConfig& f) {
   { generator_factory<G>::make(f) } -> std::same_as<G>;
 };
+
+// static_assert(check_generator_from_run<G>()) where a generator is built from a run (the trainer, Model).
+template <class G>
+constexpr bool check_generator_from_run() {
+  static_assert(GeneratorFromRun<G>,
+                "the generator needs `static G from_run(const fcm::run::FlowStageConfig&)` or a specialisation "
+                "of fcm::run::generator_factory<G> (fcm/run/flow_head.hpp)");
+  return true;
+}
 
 // The text encoder's vocabulary from training captions, with the stage's token limits.
 inline text::Vocabulary build_vocabulary(const std::vector<std::string>& captions, const FlowStageConfig& f) {
@@ -132,10 +146,10 @@ struct text_encoder_files {
 template <class T>
 struct text_encoder_files<text::WordTextEncoder<T>> {
   static text::WordTextEncoder<T> load(const std::filesystem::path& stage_dir, const FlowStageConfig& f) {
-    return text::WordTextEncoder<T>(text::Vocabulary::load(stage_dir / "vocabulary.json"), word_encoder_config(f));
+    return text::WordTextEncoder<T>(text::Vocabulary::load(stage_dir / kVocabularyFile), word_encoder_config(f));
   }
   static void save(const text::WordTextEncoder<T>& text, const std::filesystem::path& stage_dir) {
-    text.vocabulary().save(stage_dir / "vocabulary.json");
+    text.vocabulary().save(stage_dir / kVocabularyFile);
   }
 };
 

@@ -133,9 +133,7 @@ class FlowTrainer
   using T = typename Head::T;
   using Generator = G;
   static_assert(check_trainable_generator<G>());
-  static_assert(run::GeneratorFromRun<G>,
-                "fcm::train::FlowTrainer: the generator needs `static G from_run(const fcm::run::FlowStageConfig&)` "
-                "or a specialisation of fcm::run::generator_factory<G> (fcm/run/flow_head.hpp)");
+  static_assert(run::check_generator_from_run<G>());
   static_assert(std::is_same_v<typename G::Scalar, T>, "fcm::train::FlowTrainer: the generator's Scalar must be the head's");
 
   // encode: the frozen stage 1/2 representation (frozen_encoder(autoencoder)); train / heldout batchers over
