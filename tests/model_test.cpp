@@ -221,6 +221,31 @@ TEST_CASE("Model rejects empty text and lengths outside its range, naming value 
   CHECK(m.generate("a person moonwalks", 20, 0).features.rows() == 20);
 }
 
+TEST_CASE("Model names the prompt words its vocabulary lacks and refuses a prompt without a known one", "[model]") {
+  const PaperOrbit m = PaperOrbit::load(shared_run().dir);
+  const std::string known = "a person waves their right hand";
+  REQUIRE(m.coverage(known).has_value());
+  CHECK(m.coverage(known)->unknown.empty());
+  CHECK(m.generate(known, 40, 7).unknown_words.empty());
+  // Unknown words are listed once each, in order of first appearance.
+  const Generated g = m.generate("a person zorbles waves their right hand zorbles quixotically", 40, 7);
+  CHECK(g.unknown_words == std::vector<std::string>{"zorbles", "quixotically"});
+  const text::WordCoverage c = *m.coverage("a person zorbles waves their right hand zorbles quixotically");
+  CHECK(c.read == 9);
+  CHECK(c.known == 6);
+  // Only unknown words: refused, naming them and the vocabulary file.
+  CHECK_THROWS_AS(m.generate("zorbles quixotically", 40, 7), ConfigError);
+  CHECK_THAT(message_of([&] { m.generate("zorbles quixotically", 40, 7); }),
+             Catch::Contains("'zorbles', 'quixotically' are not in its vocabulary") && Catch::Contains("vocabulary.json"));
+  // In a batch, the refusal names the prompt at fault and nothing is generated.
+  CHECK_THAT(message_of([&] { m.generate_batch({{known, 40, 1}, {"zorbles", 40, 2}}); }),
+             Catch::Contains("'zorbles' is not in its vocabulary"));
+  // AnyModel reports the same.
+  const AnyModel any = AnyModel::load(shared_run().dir);
+  REQUIRE(any.coverage("zorbles").has_value());
+  CHECK(any.coverage("zorbles")->knows_nothing());
+}
+
 TEST_CASE("Model load reports a missing or corrupt run directory by the file at fault", "[model]") {
   fcm::test::TempDir tmp("fcm-model-bad");
   CHECK_THROWS_AS(PaperOrbit::load(tmp / "nothing"), IoError);

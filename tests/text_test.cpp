@@ -23,7 +23,9 @@ using fcm::Padding;
 using fcm::text::PrecomputedFeatures;
 using fcm::text::tokenize_caption;
 using fcm::text::Vocabulary;
+using fcm::text::WordCoverage;
 using fcm::text::WordTextEncoder;
+using fcm::text::no_known_word_message;
 using Words = std::vector<std::string>;
 
 // ---- the slot's contract ---------------------------------------------------------------------------------
@@ -122,6 +124,22 @@ TEST_CASE("Vocabulary truncates a long caption to max_tokens ids, bos included",
   CHECK(v.max_tokens() == 4);
   CHECK(v.encode("a b c d e f") == std::vector<Index>{Vocabulary::bos_id, v.id("a"), v.id("b"), v.id("c")});
   CHECK(v.encode("f") == std::vector<Index>{Vocabulary::bos_id, v.id("f")});
+}
+
+TEST_CASE("Vocabulary coverage lists the unknown words encode reads, once each, and counts the known ones", "[text]") {
+  const Vocabulary v = Vocabulary::build({"a person walks", "a person runs"}, {1, 0, 6});
+  const WordCoverage c = v.coverage("A person flies, flies and walks");
+  CHECK(c.read == 5);  // max_tokens 6: <bos> and the first 5 words ("walks" is cut off)
+  CHECK(c.known == 2);
+  CHECK(c.unknown == std::vector<std::string>{"flies", "and"});
+  CHECK_FALSE(c.knows_nothing());
+  const WordCoverage none = v.coverage("zebras gallop");
+  CHECK(none.knows_nothing());
+  CHECK(none.unknown == std::vector<std::string>{"zebras", "gallop"});
+  CHECK(v.coverage("a person walks").unknown.empty());
+  CHECK_FALSE(v.coverage("!!").knows_nothing());  // no word at all is encode's error, not this one
+  CHECK_THAT(no_known_word_message("zebras gallop", none),
+             Catch::Contains("'zebras gallop'") && Catch::Contains("'zebras', 'gallop' are not in its vocabulary"));
 }
 
 TEST_CASE("Vocabulary rejects a caption without words, naming it", "[text]") {

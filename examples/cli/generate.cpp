@@ -175,6 +175,17 @@ void run_generate(const GenerateArgs& a) {
                      " s at 20 fps)");
   }
 
+  // A word outside the vocabulary would silently become <unk>: say which (not with --quiet: the result's
+  // unknown_words has them), and refuse a prompt with none known.
+  if (const auto c = model.coverage(a.text)) {
+    if (c->knows_nothing()) throw UsageError("--text: " + fcm::text::no_known_word_message(a.text, *c));
+    if (!c->unknown.empty() && !a.quiet) {
+      std::string words;
+      for (const std::string& w : c->unknown) words += (words.empty() ? "'" : ", '") + w + "'";
+      std::cerr << "flowcomotion: warning: the model does not know " << words
+                << " (read as <unk>; it knows the words of its training captions, stage3/vocabulary.json)" << std::endl;
+    }
+  }
   std::vector<fcm::GenerateRequest> req;
   for (Index k = 0; k < a.batch; ++k) req.push_back({a.text, frames, a.seed + static_cast<std::uint64_t>(k)});
   fcm::GenerateOptions opt;

@@ -54,6 +54,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <concepts>
 #include <cstdint>
 #include <filesystem>
 #include <functional>
@@ -61,6 +62,7 @@
 #include <memory>
 #include <optional>
 #include <string>
+#include <string_view>
 #include <type_traits>
 #include <utility>
 #include <vector>
@@ -92,6 +94,7 @@ struct Generated {
   Matrix<double> features;  // [T, 263] HumanML3D features (not normalised)
   Matrix<double> joints;    // [T, 66] SMPL-22 joint positions, metres, Y up, facing +Z at frame 0, 20 fps
   GenerationTimes seconds;
+  std::vector<std::string> unknown_words;  // words of the caption the text encoder read as <unk> (if it reports them)
 };
 
 namespace model_detail {
@@ -235,6 +238,15 @@ class Model {
     return m;
   }
 
+  // What the prompt loses to the text encoder's vocabulary, for encoders that can tell (a `coverage(caption)`
+  // member, as WordTextEncoder's); std::nullopt for the others. generate refuses a prompt without a known word.
+  std::optional<text::WordCoverage> coverage(std::string_view caption) const {
+    if constexpr (requires(const Text& t) { { t.coverage(caption) } -> std::same_as<text::WordCoverage>; })
+      return head_->text_encoder().coverage(caption);
+    else
+      return std::nullopt;
+  }
+
   // The motion lengths this model can generate, in frames: [4, 4 * min(model.max_latent_len, flow.max_len)].
   Index min_frames() const { return kVaeMinFrames; }
   Index max_frames() const { return kVaeDownsample * std::min(cfg_.model.max_latent_len, cfg_.flow.max_len); }
@@ -258,9 +270,14 @@ class Model {
     const Index B = static_cast<Index>(requests.size());
     std::vector<std::string> captions;
     std::vector<Index> lengths;
-    for (const Request& r : requests) {
-      captions.push_back(r.text);
-      lengths.push_back(r.frames);
+    std::vector<std::vector<std::string>> unknown(requests.size());
+    for (size_t b = 0; b < requests.size(); ++b) {
+      captions.push_back(requests[b].text);
+      lengths.push_back(requests[b].frames);
+      if (const auto c = coverage(requests[b].text)) {
+        if (c->knows_nothing()) throw ConfigError("Model::generate: " + text::no_known_word_message(requests[b].text, *c));
+        unknown[b] = c->unknown;
+      }
     }
     GenerationTimes times;
     auto t0 = std::chrono::steady_clock::now();
@@ -293,6 +310,7 @@ class Model {
       g.caption = r.text;
       g.frames = r.frames;
       g.seed = r.seed;
+      g.unknown_words = std::move(unknown[static_cast<size_t>(b)]);
       g.features = y.middleRows(b * frames.time, r.frames).template cast<double>();
       norm_->denormalize(g.features);
       g.joints = motion::recover_from_ric(g.features);
@@ -431,6 +449,8 @@ class AnyModel {
   // "hybrid representation (stage 2), orbit block, flow matching, euler"
   std::string description() const { return impl_->description(); }
   void set_threads(int threads) { impl_->set_threads(threads); }
+  // Model::coverage of the loaded model (text::no_known_word_message words a refusal).
+  std::optional<text::WordCoverage> coverage(std::string_view caption) const { return impl_->coverage(caption); }
 
  private:
   struct Concept {
@@ -441,6 +461,7 @@ class AnyModel {
     virtual const run::TrainConfig& config() const = 0;
     virtual std::string description() const = 0;
     virtual void set_threads(int) = 0;
+    virtual std::optional<text::WordCoverage> coverage(std::string_view) const = 0;
   };
   template <class M>
   struct Impl final : Concept {
@@ -457,6 +478,7 @@ class AnyModel {
              " block, " + M::generator_name();
     }
     void set_threads(int t) override { model.set_threads(t); }
+    std::optional<text::WordCoverage> coverage(std::string_view c) const override { return model.coverage(c); }
     M model;
   };
 

@@ -79,7 +79,8 @@ with tempfile.TemporaryDirectory() as tmp:
     out = os.path.join(tmp, "out")
     os.makedirs(out)
     o = lambda name: os.path.join(out, name)  # noqa: E731
-    gen = lambda *extra, want=0: run("generate", "--model", model, "--text", text, *extra, want=want)  # noqa: E731
+    gen = lambda *extra, want=0, text_override=None: run(  # noqa: E731
+        "generate", "--model", model, "--text", text_override or text, *extra, want=want)
 
     # Every output kind at once; --quiet prints nothing.
     p = gen("--frames", "40", "--seed", "3", "--quiet", "--out", o("a.bvh"), "--out", o("a.npy"), "--out", o("a.html"))
@@ -171,6 +172,16 @@ with tempfile.TemporaryDirectory() as tmp:
     expect_error("--seconds and --frames", ["generate", "--model", model, "--text", text, "--seconds", "2",
                                             "--frames", "40", "--out", x], 2, "excludes", [x])
     expect_error("missing --out", ["generate", "--model", model, "--text", text], 2, "--out")
+    expect_error("a prompt without a known word", ["generate", "--model", model, "--text", "zorbles quixotically",
+                                                   "--out", x], 2, "'zorbles', 'quixotically' are not in its vocabulary", [x])
+    # A prompt with some unknown words: generated, and a warning on stderr names them (not with --quiet).
+    p = gen("--frames", "40", "--seed", "3", "--out", o("unk.npy"), text_override=text + " zorbles")
+    if "warning: the model does not know" not in p.stderr or "'zorbles'" not in p.stderr \
+            or not os.path.exists(o("unk.npy")):
+        failures.append(f"unknown word: no warning naming it or no output; stderr {p.stderr!r}")
+    p = gen("--frames", "40", "--seed", "3", "--quiet", "--out", o("unk_quiet.npy"), text_override=text + " zorbles")
+    if p.stderr:
+        failures.append(f"--quiet with an unknown word printed {p.stderr!r}")
     expect_error("no such directory", ["generate", "--model", model, "--text", text,
                                        "--out", os.path.join(tmp, "no", "x.npy")], 1, "does not exist")
     expect_error("the same file twice", ["generate", "--model", model, "--text", text, "--out", x, "--out", x], 2,

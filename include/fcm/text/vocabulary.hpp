@@ -117,6 +117,24 @@ struct VocabularyConfig {
   Index max_tokens = 64;  // ids per caption, <bos> included; longer captions are truncated
 };
 
+// What a caption loses to a vocabulary: the words encode() reads as <unk> (in order of first appearance,
+// each once) and how many of the words it reads it knows. A prompt with read > 0 and known == 0 carries no
+// text at all into the model.
+struct WordCoverage {
+  std::vector<std::string> unknown;
+  Index known = 0;  // words read and in the vocabulary (repeats counted)
+  Index read = 0;   // words read: at most max_tokens - 1, the rest is truncated
+  bool knows_nothing() const { return read > 0 && known == 0; }
+};
+
+inline std::string no_known_word_message(std::string_view caption, const WordCoverage& c) {
+  std::string words;
+  for (const std::string& w : c.unknown) words += (words.empty() ? "'" : ", '") + w + "'";
+  return "the prompt '" + std::string(caption) + "' has no word the model knows (" + words +
+         (c.unknown.size() == 1 ? " is" : " are") +
+         " not in its vocabulary, stage3/vocabulary.json: the words of its training captions)";
+}
+
 // Token ids of a batch in the layout of the features: ids[b*L + t] is token t of caption b, padded positions
 // hold <pad>; pad.time = L, pad.lengths = each caption's token count.
 struct TokenBatch {
@@ -207,6 +225,20 @@ class Vocabulary {
     ids.push_back(bos_id);
     for (size_t i = 0; i < n; ++i) ids.push_back(id(words[i]));
     return ids;
+  }
+
+  WordCoverage coverage(std::string_view caption) const {
+    const auto words = tokenize_caption(caption);
+    WordCoverage c;
+    c.read = std::min(static_cast<Index>(words.size()), max_tokens_ - 1);
+    for (Index i = 0; i < c.read; ++i) {
+      const std::string& w = words[static_cast<size_t>(i)];
+      if (contains(w))
+        ++c.known;
+      else if (std::find(c.unknown.begin(), c.unknown.end(), w) == c.unknown.end())
+        c.unknown.push_back(w);
+    }
+    return c;
   }
 
   // The captions padded to a common length: time = 0 takes the longest caption's token count, a larger

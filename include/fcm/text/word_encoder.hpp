@@ -27,6 +27,7 @@
 #include "fcm/text/vocabulary.hpp"
 
 #include <string>
+#include <string_view>
 #include <utility>
 #include <vector>
 
@@ -135,6 +136,8 @@ class WordTextEncoder {
   Index dim() const { return cfg_.dim; }
   const WordTextEncoderConfig& config() const { return cfg_; }  // mlp_hidden resolved (never 0)
   const Vocabulary& vocabulary() const { return vocab_; }
+  // Optional member of the text-encoder slot: Model reports the unknown words and refuses a prompt without a known one.
+  WordCoverage coverage(std::string_view caption) const { return vocab_.coverage(caption); }
   Embedding<T>& embedding() { return embed_; }
   LearnedPositionalEmbedding<T>& positions() { return pos_; }
   TransformerLayer<T>& layer(Index i) { return layers_.at(static_cast<size_t>(i)); }
