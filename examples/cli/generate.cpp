@@ -180,9 +180,7 @@ void run_generate(const GenerateArgs& a) {
   if (const auto c = model.coverage(a.text)) {
     if (c->knows_nothing()) throw UsageError("--text: " + fcm::text::no_known_word_message(a.text, *c));
     if (!c->unknown.empty() && !a.quiet) {
-      std::string words;
-      for (const std::string& w : c->unknown) words += (words.empty() ? "'" : ", '") + w + "'";
-      std::cerr << "flowcomotion: warning: the model does not know " << words
+      std::cerr << "flowcomotion: warning: the model does not know " << c->unknown_text()
                 << " (read as <unk>; it knows the words of its training captions, stage3/vocabulary.json)" << std::endl;
     }
   }

@@ -125,12 +125,15 @@ struct WordCoverage {
   Index known = 0;  // words read and in the vocabulary (repeats counted)
   Index read = 0;   // words read: at most max_tokens - 1, the rest is truncated
   bool knows_nothing() const { return read > 0 && known == 0; }
+  std::string unknown_text() const {  // 'w1', 'w2', ...
+    std::string words;
+    for (const std::string& w : unknown) words += (words.empty() ? "'" : ", '") + w + "'";
+    return words;
+  }
 };
 
 inline std::string no_known_word_message(std::string_view caption, const WordCoverage& c) {
-  std::string words;
-  for (const std::string& w : c.unknown) words += (words.empty() ? "'" : ", '") + w + "'";
-  return "the prompt '" + std::string(caption) + "' has no word the model knows (" + words +
+  return "the prompt '" + std::string(caption) + "' has no word the model knows (" + c.unknown_text() +
          (c.unknown.size() == 1 ? " is" : " are") +
          " not in its vocabulary, stage3/vocabulary.json: the words of its training captions)";
 }
@@ -215,24 +218,22 @@ class Vocabulary {
 
   // <bos> w1 ... as ids, at most max_tokens of them. Throws ConfigError for a caption without words.
   std::vector<Index> encode(std::string_view caption) const {
-    const auto words = tokenize_caption(caption);
+    const auto words = words_read(caption);
     if (words.empty())
       throw ConfigError("Vocabulary::encode: caption '" + std::string(caption) +
                                   "' has no word (a caption needs at least one)");
-    const size_t n = std::min(words.size(), static_cast<size_t>(max_tokens_ - 1));
     std::vector<Index> ids;
-    ids.reserve(n + 1);
+    ids.reserve(words.size() + 1);
     ids.push_back(bos_id);
-    for (size_t i = 0; i < n; ++i) ids.push_back(id(words[i]));
+    for (const std::string& w : words) ids.push_back(id(w));
     return ids;
   }
 
   WordCoverage coverage(std::string_view caption) const {
-    const auto words = tokenize_caption(caption);
+    const auto words = words_read(caption);
     WordCoverage c;
-    c.read = std::min(static_cast<Index>(words.size()), max_tokens_ - 1);
-    for (Index i = 0; i < c.read; ++i) {
-      const std::string& w = words[static_cast<size_t>(i)];
+    c.read = static_cast<Index>(words.size());
+    for (const std::string& w : words) {
       if (contains(w))
         ++c.known;
       else if (std::find(c.unknown.begin(), c.unknown.end(), w) == c.unknown.end())
@@ -332,6 +333,13 @@ class Vocabulary {
   }
 
  private:
+  // The words encode() reads: the caption's first max_tokens - 1 (the <bos> takes one id).
+  std::vector<std::string> words_read(std::string_view caption) const {
+    auto words = tokenize_caption(caption);
+    if (static_cast<Index>(words.size()) > max_tokens_ - 1) words.resize(static_cast<size_t>(max_tokens_ - 1));
+    return words;
+  }
+
   std::vector<std::string> tokens_;
   std::map<std::string, Index, std::less<>> index_;  // word -> id; std::less<> finds by string_view
   Index max_tokens_ = VocabularyConfig{}.max_tokens;
