@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Installs every Debian package that building, testing and benchmarking fcm needs. Idempotent: prints
-# nothing and changes nothing when all of them are present. Needs root (or sudo) only when installing.
+# Installs every Debian package that building, testing and benchmarking fcm needs, and any named as arguments.
+# Idempotent: prints nothing and changes nothing when all of them are present. Needs root (or sudo) only when installing.
 set -euo pipefail
 
 packages=(
@@ -15,6 +15,8 @@ packages=(
   # third-party checks of our outputs: Blender imports exported BVH; headless Chromium renders the viewer
   blender chromium fonts-dejavu-core
 )
+# Extra packages a script needs beyond these (scripts/fuzz.sh: clang), as arguments.
+packages+=("$@")
 
 missing=()
 for p in "${packages[@]}"; do

@@ -4,6 +4,14 @@ include(Catch)
 # One test executable from a handful of translation units (each about one area), linked against Catch2's
 # prebuilt main: two cores build it, and adding a test file does not add a link step.
 file(GLOB FCM_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cpp)
+# FCM_TEST_ONLY="model;flow_perf_path": build only those test files (the ThreadSanitizer preset's subset).
+set(FCM_TEST_ONLY "" CACHE STRING "Build only these *_test.cpp files (names without _test.cpp); empty: all")
+if(FCM_TEST_ONLY)
+  set(FCM_TEST_SOURCES "")
+  foreach(name IN LISTS FCM_TEST_ONLY)
+    list(APPEND FCM_TEST_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/${name}_test.cpp)
+  endforeach()
+endif()
 add_executable(fcm_tests ${FCM_TEST_SOURCES} odr_second_tu.cpp support/allocation_counter.cpp)
 target_link_libraries(fcm_tests PRIVATE fcm::fcm fcm_build_flags Catch2::Catch2WithMain)
 # The tests are small and compile-bound: at -O1 each translation unit builds in about half the time of -O3,
@@ -22,6 +30,16 @@ target_compile_definitions(fcm_tests PRIVATE
 # A Catch2 case that cannot run here (Blender missing) says SKIPPED and ctest reports it as skipped; a name
 # that matches no test case ("No tests ran", which Catch2 exits 0 on) fails instead of passing silently.
 catch_discover_tests(fcm_tests PROPERTIES SKIP_REGULAR_EXPRESSION "SKIPPED: " FAIL_REGULAR_EXPRESSION "No tests ran")
+
+# The fuzz targets' kept corpora (seeds and every crash reproducer found, tests/fuzz/corpus/<target>), replayed
+# through the same target functions libFuzzer runs, in this build's compiler and flags (tests/fuzz/README.md).
+include(${CMAKE_CURRENT_SOURCE_DIR}/fuzz/targets.cmake)
+add_executable(fcm_fuzz_replay fuzz/replay_main.cpp fuzz/targets.cpp)
+target_link_libraries(fcm_fuzz_replay PRIVATE fcm::fcm fcm_build_flags)
+target_compile_options(fcm_fuzz_replay PRIVATE ${fcm_test_opt})
+foreach(t IN LISTS FCM_FUZZ_TARGETS)
+  add_test(NAME fuzz_replay_${t} COMMAND fcm_fuzz_replay ${t} ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/corpus/${t})
+endforeach()
 
 # Packaging: install into a scratch prefix, then build a separate project that uses find_package(fcm).
 add_test(NAME package_consumer

@@ -164,8 +164,8 @@ inline CaptionLine parse_caption_line(std::string_view line, const std::string& 
 }
 
 // Every non-blank line of a text file with its 1-based line number. A file without captions is an error.
-inline std::vector<std::pair<size_t, CaptionLine>> read_caption_file(const std::filesystem::path& path) {
-  const std::string text = read_file_bytes(path);
+// parse_caption_text: the same from the file's text; `path` names it in messages.
+inline std::vector<std::pair<size_t, CaptionLine>> parse_caption_text(std::string_view text, const std::filesystem::path& path) {
   std::vector<std::pair<size_t, CaptionLine>> out;
   const auto lines = detail::split_lines(text);
   for (size_t i = 0; i < lines.size(); ++i) {
@@ -176,9 +176,13 @@ inline std::vector<std::pair<size_t, CaptionLine>> read_caption_file(const std::
   return out;
 }
 
+inline std::vector<std::pair<size_t, CaptionLine>> read_caption_file(const std::filesystem::path& path) {
+  return parse_caption_text(read_file_bytes(path), path);
+}
+
 // The ids of a split file with their 1-based line numbers; blank lines are ignored, a duplicate is an error.
-inline std::vector<std::pair<size_t, std::string>> read_split_file(const std::filesystem::path& path) {
-  const std::string text = read_file_bytes(path);
+// parse_split_text: the same from the file's text; `path` names it in messages.
+inline std::vector<std::pair<size_t, std::string>> parse_split_text(std::string_view text, const std::filesystem::path& path) {
   std::vector<std::pair<size_t, std::string>> out;
   std::set<std::string, std::less<>> seen;
   const auto lines = detail::split_lines(text);
@@ -192,6 +196,10 @@ inline std::vector<std::pair<size_t, std::string>> read_split_file(const std::fi
     out.emplace_back(i + 1, std::string(id));
   }
   return out;
+}
+
+inline std::vector<std::pair<size_t, std::string>> read_split_file(const std::filesystem::path& path) {
+  return parse_split_text(read_file_bytes(path), path);
 }
 
 // A uniformly random permutation of 0..n-1 (Fisher-Yates on fcm::Rng, identical on every platform).

@@ -233,15 +233,15 @@ inline double json_seconds(const nlohmann::json& v, const std::string& where, co
 
 }  // namespace prepare_detail
 
-// The generic preset (module comment). BVH files are source/*.bvh (not recursive), read with `map`
-// through PrepareConfig::features by the caller.
-inline std::vector<PrepareClip> generic_prepare_clips(const std::filesystem::path& source, const std::filesystem::path& captions_json,
-                                                      size_t max_clips = 0) {
-  namespace fs = std::filesystem;
-  if (!fs::is_directory(source)) throw IoError("generic dataset: source directory '" + source.string() + "' does not exist");
-  if (!fs::is_regular_file(captions_json)) throw IoError("generic dataset: captions file '" + captions_json.string() + "' does not exist");
-  const std::string file = "captions file '" + captions_json.string() + "'";
-  const std::string bytes = read_file_bytes(captions_json);
+// One clip's entry of a captions JSON file: its captions and the split it names ("" when it names none).
+struct CaptionJsonEntry {
+  std::vector<CaptionSpec> captions;
+  std::string split;
+};
+
+// The captions JSON file of the generic preset (module comment) from its bytes; `file` names it in messages
+// ("captions file 'x.json'"). Clip names are not checked against any folder here.
+inline std::map<std::string, CaptionJsonEntry> parse_caption_json(std::string_view bytes, const std::string& file) {
   nlohmann::json j;
   try {
     j = nlohmann::json::parse(bytes);
@@ -250,39 +250,25 @@ inline std::vector<PrepareClip> generic_prepare_clips(const std::filesystem::pat
     const size_t at = std::min(static_cast<size_t>(e.byte), bytes.size());
     const size_t line = 1 + static_cast<size_t>(std::count(bytes.begin(), bytes.begin() + static_cast<std::ptrdiff_t>(at > 0 ? at - 1 : 0), '\n'));
     throw FormatError(file + " line " + std::to_string(line) + ": not valid JSON (" + e.what() + ")");
+  } catch (const nlohmann::json::exception& e) {  // out_of_range: a number beyond double's range
+    throw FormatError(file + ": not valid JSON (" + e.what() + ")");
   }
   if (!j.is_object()) throw FormatError(file + ": expected an object mapping clip names to captions");
-
-  std::map<std::string, fs::path> bvhs;
-  for (const auto& e : fs::directory_iterator(source))
-    if (e.is_regular_file() && e.path().extension() == ".bvh") bvhs.emplace(e.path().stem().string(), e.path());
-  for (const auto& [name, value] : j.items())
-    if (!bvhs.count(name)) throw FormatError(file + ": clip '" + name + "' has no BVH file '" + (source / (name + ".bvh")).string() + "'");
-
-  std::vector<PrepareClip> out;
-  for (const auto& [name, path] : bvhs) {
-    if (max_clips > 0 && out.size() >= max_clips) break;
-    PrepareClip p{name, path, {}, {}};
-    prepare_detail::check_id(name, file + ": BVH file '" + path.string() + "'");
-    const auto it = j.find(name);
-    if (it == j.end()) {
-      p.splits = {prepare_detail::hash_split(name)};
-      out.push_back(std::move(p));  // no captions: counted as filtered by the writer
-      continue;
-    }
+  std::map<std::string, CaptionJsonEntry> out;
+  for (const auto& [name, entry] : j.items()) {
     const std::string where = file + ": clip '" + name + "'";
-    const nlohmann::json* list = &*it;
-    std::string split;
-    if (it->is_object()) {
-      for (const auto& [k, v] : it->items())
+    const nlohmann::json* list = &entry;
+    CaptionJsonEntry e;
+    if (entry.is_object()) {
+      for (const auto& [k, v] : entry.items())
         if (k != "captions" && k != "split") throw FormatError(where + ": unknown field '" + k + "' (expected 'captions' and 'split')");
-      if (!it->contains("captions")) throw FormatError(where + ": field 'captions' is missing");
-      list = &(*it)["captions"];
-      if (it->contains("split")) {
-        if (!(*it)["split"].is_string()) throw FormatError(where + ": field 'split' must be \"train\", \"val\" or \"test\"");
-        split = (*it)["split"].get<std::string>();
-        if (split != "train" && split != "val" && split != "test")
-          throw FormatError(where + ": field 'split' is '" + split + "', expected train, val or test");
+      if (!entry.contains("captions")) throw FormatError(where + ": field 'captions' is missing");
+      list = &entry["captions"];
+      if (entry.contains("split")) {
+        if (!entry["split"].is_string()) throw FormatError(where + ": field 'split' must be \"train\", \"val\" or \"test\"");
+        e.split = entry["split"].get<std::string>();
+        if (e.split != "train" && e.split != "val" && e.split != "test")
+          throw FormatError(where + ": field 'split' is '" + e.split + "', expected train, val or test");
       }
     }
     if (!list->is_array()) throw FormatError(where + ": expected a list of captions (or an object with 'captions')");
@@ -302,9 +288,42 @@ inline std::vector<PrepareClip> generic_prepare_clips(const std::filesystem::pat
       } else {
         throw FormatError(cw + ": expected a string or {\"text\", \"start\", \"end\"}, got " + c.dump());
       }
-      p.captions.push_back(std::move(spec));
+      e.captions.push_back(std::move(spec));
     }
-    p.splits = {split.empty() ? prepare_detail::hash_split(name) : split};
+    out.emplace(name, std::move(e));
+  }
+  return out;
+}
+
+// The generic preset (module comment). BVH files are source/*.bvh (not recursive), read with `map`
+// through PrepareConfig::features by the caller.
+inline std::vector<PrepareClip> generic_prepare_clips(const std::filesystem::path& source, const std::filesystem::path& captions_json,
+                                                      size_t max_clips = 0) {
+  namespace fs = std::filesystem;
+  if (!fs::is_directory(source)) throw IoError("generic dataset: source directory '" + source.string() + "' does not exist");
+  if (!fs::is_regular_file(captions_json)) throw IoError("generic dataset: captions file '" + captions_json.string() + "' does not exist");
+  const std::string file = "captions file '" + captions_json.string() + "'";
+  const std::map<std::string, CaptionJsonEntry> entries = parse_caption_json(read_file_bytes(captions_json), file);
+
+  std::map<std::string, fs::path> bvhs;
+  for (const auto& e : fs::directory_iterator(source))
+    if (e.is_regular_file() && e.path().extension() == ".bvh") bvhs.emplace(e.path().stem().string(), e.path());
+  for (const auto& [name, entry] : entries)
+    if (!bvhs.count(name)) throw FormatError(file + ": clip '" + name + "' has no BVH file '" + (source / (name + ".bvh")).string() + "'");
+
+  std::vector<PrepareClip> out;
+  for (const auto& [name, path] : bvhs) {
+    if (max_clips > 0 && out.size() >= max_clips) break;
+    PrepareClip p{name, path, {}, {}};
+    prepare_detail::check_id(name, file + ": BVH file '" + path.string() + "'");
+    const auto it = entries.find(name);
+    if (it == entries.end()) {
+      p.splits = {prepare_detail::hash_split(name)};
+      out.push_back(std::move(p));  // no captions: counted as filtered by the writer
+      continue;
+    }
+    p.captions = it->second.captions;
+    p.splits = {it->second.split.empty() ? prepare_detail::hash_split(name) : it->second.split};
     out.push_back(std::move(p));
   }
   return out;

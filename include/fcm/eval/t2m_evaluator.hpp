@@ -604,7 +604,7 @@ class T2MEvaluator {
     nlohmann::json j;
     try {
       j = nlohmann::json::parse(in);
-    } catch (const nlohmann::json::parse_error& e) {
+    } catch (const nlohmann::json::exception& e) {
       throw FormatError(where + ": not valid JSON (" + e.what() + ")");
     }
     if (!j.is_object()) throw FormatError(where + ": expected a JSON object");

@@ -263,6 +263,12 @@ inline NpyHeader parse_npy_header(std::string_view bytes, const std::string& sou
   for (Index d : h.shape)
     if (__builtin_mul_overflow(bytes_needed, static_cast<std::uint64_t>(d), &bytes_needed))
       throw FormatError(where + "header field 'shape' " + detail::dims_string(h.shape) + " overflows");
+  // An empty array's other dimensions still make strides: their product must fit an index too.
+  Index stride_bytes = static_cast<Index>(h.itemsize());
+  for (Index d : h.shape)
+    if (d > 0 && __builtin_mul_overflow(stride_bytes, d, &stride_bytes))
+      throw FormatError(where + "header field 'shape' " + detail::dims_string(h.shape) +
+                        " overflows (the product of its non-zero dimensions is too large)");
   const size_t remaining = bytes.size() - h.data_offset;
   if (bytes_needed != remaining)
     throw FormatError(where + "header field 'shape' " + detail::dims_string(h.shape) + " of '" + h.descr + "' needs " +
@@ -275,12 +281,12 @@ inline NpyHeader read_npy_header(const std::filesystem::path& path) {
 }
 
 // The N-d array as T (float, double, int32_t or int64_t). Integers convert to floats; floats never convert
-// to integers; int64 values that do not fit int32 are an error.
+// to integers; int64 values that do not fit int32 are an error. parse_npy reads the bytes of a file (`source`
+// names it in messages); load_npy reads the file.
 template <class T>
-NpyArray<T> load_npy(const std::filesystem::path& path, const NpyLoadOptions& opt = {}) {
-  static_assert(detail::npy_supported<T>, "fcm::load_npy: T must be float, double, int32_t or int64_t");
-  const std::string source = path.string(), where = detail::npy_where(source);
-  const std::string bytes = read_file_bytes(path);
+NpyArray<T> parse_npy(std::string_view bytes, const std::string& source, const NpyLoadOptions& opt = {}) {
+  static_assert(detail::npy_supported<T>, "fcm::parse_npy: T must be float, double, int32_t or int64_t");
+  const std::string where = detail::npy_where(source);
   const NpyHeader h = parse_npy_header(bytes, source);
   if (std::is_integral_v<T> && h.is_float())
     throw FormatError(where + "header field 'descr' is '" + h.descr + "' but integers were requested");
@@ -300,6 +306,12 @@ NpyArray<T> load_npy(const std::filesystem::path& path, const NpyLoadOptions& op
     }
   }
   return out;
+}
+
+template <class T>
+NpyArray<T> load_npy(const std::filesystem::path& path, const NpyLoadOptions& opt = {}) {
+  static_assert(detail::npy_supported<T>, "fcm::load_npy: T must be float, double, int32_t or int64_t");
+  return parse_npy<T>(read_file_bytes(path), path.string(), opt);
 }
 
 template <class T>

@@ -146,6 +146,17 @@ inline bool ascii_iequal(std::string_view a, std::string_view b) {
 
 inline bool is_bvh_space(char c) { return c == ' ' || c == '\t' || c == '\r' || c == '\v' || c == '\f'; }
 
+// What a joint name may be, in the parser and the writer alike: what one is written can be read back.
+inline bool valid_joint_name(const std::string& n) {
+  if (n.empty() || n.front() == ' ' || n.back() == ' ') return false;
+  for (size_t i = 0; i < n.size(); ++i) {
+    const char c = n[i];
+    if (c == '{' || c == '}' || (is_bvh_space(c) && c != ' ') || c == '\n') return false;
+    if (c == ' ' && i + 1 < n.size() && n[i + 1] == ' ') return false;
+  }
+  return true;
+}
+
 enum class NumberStatus { ok, invalid, nonfinite, out_of_range };
 
 // The whole token must be a number; a leading '+' is accepted (from_chars alone rejects it).
@@ -357,6 +368,8 @@ class BvhParser {
       name += t->text;
     }
     if (name.empty()) lex_.fail(line, std::string("expected a joint name after ") + keyword);
+    if (!valid_joint_name(name))
+      lex_.fail(line, "joint name " + quote_token(name) + " contains a brace ('{' or '}' must stand apart, with spaces around)");
     const int existing = bvh_.find(name);
     if (existing >= 0)
       lex_.fail(line, "duplicate joint name " + quote_token(name) + " (first defined at line " +
@@ -531,16 +544,6 @@ inline void append_number(std::string& out, double v, int decimals) {
   std::string_view s(buf, static_cast<size_t>(r.ptr - buf));
   if (!s.empty() && s[0] == '-' && s.find_first_not_of("0.", 1) == std::string_view::npos) s.remove_prefix(1);
   out.append(s);
-}
-
-inline bool valid_joint_name(const std::string& n) {
-  if (n.empty() || n.front() == ' ' || n.back() == ' ') return false;
-  for (size_t i = 0; i < n.size(); ++i) {
-    const char c = n[i];
-    if (c == '{' || c == '}' || (is_bvh_space(c) && c != ' ') || c == '\n') return false;
-    if (c == ' ' && i + 1 < n.size() && n[i + 1] == ' ') return false;
-  }
-  return true;
 }
 
 }  // namespace detail

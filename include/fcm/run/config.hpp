@@ -42,11 +42,14 @@
 #include <nlohmann/json.hpp>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <string>
 #include <tuple>
+#include <type_traits>
 #include <vector>
 
 namespace fcm::inline FCM_ABI::run {
@@ -286,6 +289,34 @@ inline std::string key_path(const std::string& path, const std::string& key) {
 template <Section S>
 void read_section(const nlohmann::json& j, const std::string& path, S& s);
 
+template <class V>
+concept IntegerList = requires { typename V::value_type; } && std::is_same_v<V, std::vector<typename V::value_type>> &&
+                      std::is_integral_v<typename V::value_type> && !std::is_same_v<typename V::value_type, bool>;
+
+// A whole number in I's range (a float such as 1e90 would otherwise be cast to I: undefined behaviour).
+template <class I>
+I json_integer(const nlohmann::json& v, const std::string& where) {
+  const auto bad = [&](const std::string& why) -> I { throw ConfigError("config: '" + where + "' = " + v.dump() + " " + why); };
+  if (!v.is_number()) throw ConfigError("config: '" + where + "' has the wrong type (" + std::string(v.type_name()) + "), expected an integer");
+  if (v.is_number_unsigned()) {
+    const auto x = v.get<std::uint64_t>();
+    return x > static_cast<std::uint64_t>(std::numeric_limits<I>::max()) ? bad("is out of range") : static_cast<I>(x);
+  }
+  if (v.is_number_integer()) {
+    const auto x = v.get<std::int64_t>();
+    if (x < 0 && std::is_unsigned_v<I>) return bad("must be >= 0");
+    if constexpr (std::is_signed_v<I>)
+      if (x < static_cast<std::int64_t>(std::numeric_limits<I>::min()) || x > static_cast<std::int64_t>(std::numeric_limits<I>::max()))
+        return bad("is out of range");
+    return static_cast<I>(x);
+  }
+  const double x = v.get<double>();
+  if (!(x == std::floor(x))) return bad("must be a whole number");
+  if (!(x >= static_cast<double>(std::numeric_limits<I>::min()) && x < std::ldexp(1.0, std::numeric_limits<I>::digits)))
+    return bad("is out of range");
+  return static_cast<I>(x);
+}
+
 // j[key] into out when j has the key (a section recursively, a kind by its name); a missing key keeps out.
 template <class V>
 void read_key(const nlohmann::json& j, const std::string& path, const char* key, V& out) {
@@ -298,6 +329,15 @@ void read_key(const nlohmann::json& j, const std::string& path, const char* key,
     const std::optional<V> kind = kind_from_name<V>(name);
     if (!kind) throw ConfigError("config: " + key_path(path, key) + " '" + name + "' (expected " + kind_names_text<V>() + ")");
     out = *kind;
+  } else if constexpr (std::is_integral_v<V> && !std::is_same_v<V, bool>) {
+    out = json_integer<V>(j.at(key), key_path(path, key));
+  } else if constexpr (IntegerList<V>) {
+    const nlohmann::json& v = j.at(key);
+    if (!v.is_array()) throw ConfigError("config: '" + key_path(path, key) + "' has the wrong type (" + v.type_name() + "), expected a list of integers");
+    V list;
+    for (size_t i = 0; i < v.size(); ++i)
+      list.push_back(json_integer<typename V::value_type>(v[i], key_path(path, key) + "[" + std::to_string(i) + "]"));
+    out = std::move(list);
   } else {
     try {
       out = j.at(key).get<V>();
@@ -419,7 +459,7 @@ inline TrainConfig parse_config_text(const std::string& text, const std::string&
   nlohmann::json j;
   try {
     j = nlohmann::json::parse(text);
-  } catch (const nlohmann::json::parse_error& e) {
+  } catch (const nlohmann::json::exception& e) {
     throw ConfigError("config " + source + ": not valid JSON: " + e.what());
   }
   try {

@@ -52,7 +52,7 @@ class PrecomputedFeatures {
     nlohmann::json j;
     try {
       j = nlohmann::json::parse(read_file_bytes(index_path));
-    } catch (const nlohmann::json::parse_error& e) {
+    } catch (const nlohmann::json::exception& e) {
       throw FormatError(where + "not valid JSON: " + e.what());
     }
     auto fail = [&](const std::string& what) { throw FormatError(where + what); };

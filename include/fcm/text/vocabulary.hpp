@@ -317,12 +317,14 @@ class Vocabulary {
   void save(const std::filesystem::path& path) const { write_file_atomically(path, to_json().dump(1) + "\n"); }
 
   // Throws IoError when the file cannot be read, FormatError when it is not a valid vocabulary.
-  static Vocabulary load(const std::filesystem::path& path) {
-    const std::string source = "'" + path.string() + "'";
+  static Vocabulary load(const std::filesystem::path& path) { return parse(read_file_bytes(path), "'" + path.string() + "'"); }
+
+  // The same from the file's bytes; `source` names it in messages.
+  static Vocabulary parse(std::string_view bytes, const std::string& source) {
     nlohmann::json j;
     try {
-      j = nlohmann::json::parse(read_file_bytes(path));
-    } catch (const nlohmann::json::parse_error& e) {
+      j = nlohmann::json::parse(bytes);
+    } catch (const nlohmann::json::exception& e) {
       throw FormatError("vocabulary " + source + ": not valid JSON: " + e.what());
     }
     return from_json(j, source);
