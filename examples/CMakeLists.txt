@@ -66,6 +66,11 @@ if(FCM_BUILD_TESTS)
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/test_evaluate_generation.py
       --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
   set_tests_properties(cli_evaluate_generation PROPERTIES TIMEOUT 600)
+  # Kill-anywhere training (stages 1 and 3), a full disk during a checkpoint, a NaN stop, verified model files.
+  add_test(NAME cli_reliability
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/reliability_test.py
+      --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
+  set_tests_properties(cli_reliability PROPERTIES TIMEOUT 600)
   # A coupling and a solver of one's own: gradient-checked, trained (stages 1 and 3) and sampled through Model.
   add_test(NAME example_custom_component
     COMMAND custom_component --data ${FCM_DATA_DIR} --out ${CMAKE_CURRENT_BINARY_DIR}/custom-component-run --steps 30)

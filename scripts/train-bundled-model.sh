@@ -27,4 +27,8 @@ mkdir -p "$dest/stage2" "$dest/stage3"
 cp "$run/config.json" "$run/Mean.npy" "$run/Std.npy" "$dest/"
 cp "$run/stage2/model.safetensors" "$dest/stage2/"
 cp "$run/stage3/model.safetensors" "$run/stage3/vocabulary.json" "$run/stage3/config.json" "$dest/stage3/"
+# The checksums fcm::Model::load verifies (fcm/io/checksums.hpp), for the files the bundle keeps.
+(cd "$dest" && sha256sum config.json Mean.npy Std.npy >SHA256SUMS)
+(cd "$dest/stage2" && sha256sum model.safetensors >SHA256SUMS)
+(cd "$dest/stage3" && sha256sum config.json model.safetensors vocabulary.json >SHA256SUMS)
 echo "bundled model written to $dest"

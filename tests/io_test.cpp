@@ -1,7 +1,9 @@
-// Serialisation: safetensors (read, write, strict validation), module checkpoints, .npy, atomic writes.
+// Serialisation: safetensors (read, write, strict validation), module checkpoints, .npy, atomic writes,
+// checksummed directories and the staged multi-file commit.
 #include <fcm/core.hpp>
 #include <fcm/io/atomic_file.hpp>
 #include <fcm/io/checkpoint.hpp>
+#include <fcm/io/checksums.hpp>
 #include <fcm/io/npy.hpp>
 #include <fcm/io/safetensors.hpp>
 #include <fcm/io/sha256.hpp>
@@ -14,8 +16,10 @@
 
 #include <unistd.h>
 
+#include <algorithm>
 #include <atomic>
 #include <bit>
+#include <cctype>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -855,4 +859,148 @@ TEST_CASE("SHA-256 gives the FIPS 180-4 test vectors, also fed in pieces and fro
   CHECK(fcm::sha256_file(file) == fcm::sha256_hex(std::string(70000, 'a')));
   std::filesystem::remove(file);
   CHECK_THROWS_AS(fcm::sha256_file(file), fcm::IoError);
+}
+
+namespace {
+
+void put(const fs::path& file, const std::string& bytes) {
+  fs::create_directories(file.parent_path());
+  std::ofstream(file, std::ios::binary) << bytes;
+}
+std::string get(const fs::path& file) { return fcm::read_file_bytes(file); }
+
+// One generation of a two-file checkpoint written with StagedFiles, as TrainLoop::save does.
+void commit_generation(const fs::path& dir, const std::string& tag, const std::vector<std::string>& kept = {}) {
+  fcm::StagedFiles staged(dir);
+  put(staged.staging() / "model.safetensors", "model " + tag);
+  put(staged.staging() / "optimizer.safetensors", "optimizer " + tag);
+  staged.commit(kept);
+}
+
+}  // namespace
+
+TEST_CASE("SHA256SUMS is sha256sum's format and round-trips, and a bad line is refused naming it", "[io][checksums]") {
+  const fcm::Checksums sums = {{"b.txt", fcm::sha256_hex("b")}, {"a/x.bin", fcm::sha256_hex("x")}};
+  const std::string text = fcm::format_checksums(sums);
+  CHECK(text == fcm::sha256_hex("x") + "  a/x.bin\n" + fcm::sha256_hex("b") + "  b.txt\n");  // sorted by name
+  CHECK(fcm::parse_checksums(text, "m") == sums);
+  // sha256sum -b marks binary mode with '*'; upper-case hex is the same digest.
+  std::string upper = fcm::sha256_hex("b");
+  for (char& c : upper) c = static_cast<char>(std::toupper(static_cast<unsigned char>(c)));
+  CHECK(fcm::parse_checksums(upper + " *b.txt\r\n\n", "m").at("b.txt") == fcm::sha256_hex("b"));
+  CHECK_THROWS_WITH(fcm::parse_checksums("abc  b.txt\n", "m"), Contains("m line 1") && Contains("64 hex digits"));
+  CHECK_THROWS_WITH(fcm::parse_checksums(std::string(64, 'g') + "  b.txt\n", "m"), Contains("not a hex digit"));
+  CHECK_THROWS_WITH(fcm::parse_checksums(fcm::sha256_hex("") + "  ../up\n", "m"), Contains("'../up' is not a relative path"));
+  CHECK_THROWS_WITH(fcm::parse_checksums(fcm::sha256_hex("") + "  /abs\n", "m"), Contains("not a relative path"));
+  CHECK_THROWS_WITH(fcm::parse_checksums(text + text, "m"), Contains("m line 3") && Contains("listed twice"));
+}
+
+TEST_CASE("verify_checksums names the file that was truncated, changed or never listed", "[io][checksums]") {
+  TempDir tmp;
+  put(tmp / "model.safetensors", "weights");
+  put(tmp / "config.json", "{}");
+  CHECK_FALSE(fcm::verify_checksums(tmp.path, {"model.safetensors"}, "model directory 'm'"));  // no manifest: not checked
+  fcm::write_checksums(tmp.path, {"model.safetensors", "config.json"});
+  CHECK(get(tmp / "SHA256SUMS") == fcm::sha256_hex("{}") + "  config.json\n" + fcm::sha256_hex("weights") + "  model.safetensors\n");
+  CHECK(fcm::verify_checksums(tmp.path, {"model.safetensors", "config.json"}, "model directory 'm'"));
+  put(tmp / "model.safetensors", "weight");  // truncated by one byte
+  CHECK_THROWS_WITH(fcm::verify_checksums(tmp.path, {"config.json", "model.safetensors"}, "model directory 'm'"),
+                    Contains("model directory 'm': ") && Contains("model.safetensors does not match its checksum") &&
+                        Contains(fcm::sha256_hex("weights")));
+  put(tmp / "vocabulary.json", "[]");
+  CHECK_THROWS_WITH(fcm::verify_checksums(tmp.path, {"vocabulary.json"}, "w"), Contains("vocabulary.json is not listed in"));
+}
+
+TEST_CASE("StagedFiles commits a generation whole: files, SHA256SUMS and nothing left over", "[io][checksums]") {
+  TempDir tmp;
+  put(tmp / "config.json", "config");
+  commit_generation(tmp.path, "1", {"config.json"});
+  CHECK(get(tmp / "model.safetensors") == "model 1");
+  CHECK(fcm::verify_checksums(tmp.path, {"model.safetensors", "optimizer.safetensors", "config.json"}, "d"));
+  commit_generation(tmp.path, "2", {"config.json"});
+  CHECK(get(tmp / "model.safetensors") == "model 2");
+  CHECK(get(tmp / "optimizer.safetensors") == "optimizer 2");
+  CHECK(fcm::read_checksums(tmp.path)->size() == 3);
+  std::vector<std::string> names = tmp.entry_names();
+  std::sort(names.begin(), names.end());
+  CHECK(names == std::vector<std::string>{"SHA256SUMS", "config.json", "model.safetensors", "optimizer.safetensors"});
+  {  // abandoned (an exception between the writes): the directory keeps generation 2, no staging left
+    fcm::StagedFiles staged(tmp.path);
+    put(staged.staging() / "model.safetensors", "model 3");
+  }
+  CHECK(get(tmp / "model.safetensors") == "model 2");
+  CHECK_FALSE(fs::exists(tmp / fcm::kStagingDir));
+  CHECK(fcm::verify_checksums(tmp.path, {"model.safetensors", "optimizer.safetensors"}, "d"));
+}
+
+// The states a process killed inside StagedFiles::commit leaves behind, made on disk exactly as the kill would
+// leave them, then recovered: the directory must end as one whole generation, never a mix.
+TEST_CASE("recover_staged_files turns every interrupted commit into one whole generation", "[io][checksums]") {
+  const auto staged_gen3 = [](const fs::path& dir) {
+    put(dir / fcm::kStagingDir / "model.safetensors", "model 3");
+    put(dir / fcm::kStagingDir / "optimizer.safetensors", "optimizer 3");
+  };
+  const auto manifest_of_gen3 = [](const fs::path& dir) {
+    fcm::write_file_atomically(dir / fcm::kChecksumFile,
+                               fcm::format_checksums({{"model.safetensors", fcm::sha256_hex("model 3")},
+                                                      {"optimizer.safetensors", fcm::sha256_hex("optimizer 3")}}));
+  };
+  const auto generation = [](const fs::path& dir) {
+    CHECK_FALSE(fs::exists(dir / fcm::kStagingDir));
+    CHECK(fcm::verify_checksums(dir, {"model.safetensors", "optimizer.safetensors"}, "d"));
+    const std::string m = get(dir / "model.safetensors"), o = get(dir / "optimizer.safetensors");
+    CHECK(m.back() == o.back());
+    return m.back();
+  };
+  SECTION("killed while staging (before the commit point): the previous generation stays") {
+    TempDir tmp;
+    commit_generation(tmp.path, "2");
+    put(tmp / fcm::kStagingDir / "model.safetensors", "model 3");
+    put(tmp / fcm::kStagingDir / "optimizer.safetensors.tmp.123.0", "optim");  // a writer killed mid-file
+    CHECK_FALSE(fcm::recover_staged_files(tmp.path));
+    CHECK(generation(tmp.path) == '2');
+  }
+  SECTION("killed after staging, before SHA256SUMS was replaced: the previous generation stays") {
+    TempDir tmp;
+    commit_generation(tmp.path, "2");
+    staged_gen3(tmp.path);
+    put(tmp / "SHA256SUMS.tmp.123.4", "half a manifest");
+    CHECK_FALSE(fcm::recover_staged_files(tmp.path));
+    CHECK(generation(tmp.path) == '2');
+    CHECK(tmp.entry_count() == 3);  // the dead writer's temporary is gone
+  }
+  SECTION("killed right after the commit point, before any rename: rolled forward") {
+    TempDir tmp;
+    commit_generation(tmp.path, "2");
+    staged_gen3(tmp.path);
+    manifest_of_gen3(tmp.path);
+    CHECK(fcm::recover_staged_files(tmp.path));
+    CHECK(generation(tmp.path) == '3');
+  }
+  SECTION("killed between the renames: rolled forward") {
+    TempDir tmp;
+    commit_generation(tmp.path, "2");
+    staged_gen3(tmp.path);
+    manifest_of_gen3(tmp.path);
+    fs::rename(tmp / fcm::kStagingDir / "model.safetensors", tmp / "model.safetensors");
+    CHECK(fcm::recover_staged_files(tmp.path));
+    CHECK(generation(tmp.path) == '3');
+  }
+  SECTION("the first checkpoint killed before its commit: nothing is left to load") {
+    TempDir tmp;
+    staged_gen3(tmp.path);
+    CHECK_FALSE(fcm::recover_staged_files(tmp.path));
+    CHECK(tmp.entry_count() == 0);
+  }
+  SECTION("a staged file that matches no line (a corrupt staging): dropped, the committed generation stays") {
+    TempDir tmp;
+    commit_generation(tmp.path, "2");
+    staged_gen3(tmp.path);
+    manifest_of_gen3(tmp.path);
+    put(tmp / fcm::kStagingDir / "optimizer.safetensors", "optimizer 3 but cut");
+    CHECK_FALSE(fcm::recover_staged_files(tmp.path));
+    CHECK_FALSE(fs::exists(tmp / fcm::kStagingDir));
+    // SHA256SUMS is generation 3's but the files are 2's: loading refuses instead of mixing.
+    CHECK_THROWS_WITH(fcm::verify_checksums(tmp.path, {"model.safetensors"}, "d"), Contains("does not match its checksum"));
+  }
 }

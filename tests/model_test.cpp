@@ -3,6 +3,7 @@
 #include <catch2/catch.hpp>
 
 #include "fcm/eval/prompts.hpp"
+#include "fcm/io/checksums.hpp"
 #include "fcm/io/npy.hpp"
 #include "fcm/model.hpp"
 #include "fcm/train/flow_head.hpp"
@@ -13,9 +14,11 @@
 
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <map>
 #include <memory>
 #include <string>
+#include <thread>
 #include <vector>
 
 namespace fs = std::filesystem;
@@ -401,6 +404,95 @@ TEST_CASE("Model thread count changes nothing but speed", "[model]") {
   const Generated b = m.generate("a person walks forward, then turns left", 60, 9);
   CHECK(a.features == b.features);
   CHECK((a.features - one.features).cwiseAbs().maxCoeff() <= 1e-4 * one.features.cwiseAbs().maxCoeff());
+}
+
+TEST_CASE("Model refuses a batch whose buffers exceed the available memory, before allocating", "[model][limits]") {
+  const PaperOrbit m = PaperOrbit::load(shared_run().dir);
+  const std::uint64_t one = m.generation_bytes(1, 96);
+  CHECK(one > 96 * (263 + 66) * sizeof(double));  // at least the results themselves
+  const std::uint64_t memo = m.head().network().step_memo_limit();
+  CHECK(m.generation_bytes(1000, 96) - memo == 1000 * (one - memo));
+  CHECK(m.generation_bytes(1, 48) < one);
+  CHECK(m.generation_bytes(Index(1) << 62, 96) == std::numeric_limits<std::uint64_t>::max());  // saturates
+  const auto available = fcm::available_memory_bytes();
+  REQUIRE(available.has_value());  // Linux: /proc/meminfo
+  CHECK(*available > 0);
+  const Index too_many = static_cast<Index>(*available / (one - memo) + 1);
+  CHECK_THROWS_AS(m.check_memory(too_many, 96), fcm::ConfigError);
+  CHECK_THAT(message_of([&] { m.check_memory(too_many, 96); }),
+             Catch::Contains(std::to_string(too_many) + " motions of 96 frames need about") && Catch::Contains("smaller batches"));
+  CHECK_NOTHROW(m.check_memory(1, 96));
+}
+
+TEST_CASE("Model generate called from 4 threads at once gives the bytes of the calls one by one", "[model][threads]") {
+  const std::vector<GenerateRequest> req = {{"a person walks forward, then turns left", 60, 1},
+                                            {"a person waves both hands", 33, 2},
+                                            {"someone walks backward", 96, 3},
+                                            {"a person waves their right hand", 12, 4}};
+  for (const int model_threads : {1, 2}) {
+    PaperOrbit m = PaperOrbit::load(shared_run().dir);
+    m.set_threads(model_threads);  // 2: the callers also share the worker pool (core/parallel.hpp)
+    const PaperOrbit& cm = m;      // generate is const: what the threads are allowed to call together
+    std::vector<Generated> serial;
+    for (const auto& r : req) serial.push_back(cm.generate(r.text, r.frames, r.seed));
+    const std::vector<Generated> serial_batch = cm.generate_batch(req);
+    std::vector<Generated> par(req.size());
+    std::vector<std::vector<Generated>> par_batch(req.size());
+    std::vector<std::thread> threads;
+    for (size_t i = 0; i < req.size(); ++i)
+      threads.emplace_back([&, i] {
+        for (int rep = 0; rep < 3; ++rep) {  // overlapping calls, not one after another
+          par[i] = cm.generate(req[i].text, req[i].frames, req[i].seed);
+          par_batch[i] = cm.generate_batch(req);
+        }
+      });
+    for (auto& t : threads) t.join();
+    for (size_t i = 0; i < req.size(); ++i) {
+      INFO("model threads " << model_threads << ", request " << i);
+      CHECK(par[i].features == serial[i].features);
+      CHECK(par[i].joints == serial[i].joints);
+      for (size_t k = 0; k < req.size(); ++k) CHECK(par_batch[i][k].features == serial_batch[k].features);
+    }
+  }
+}
+
+TEST_CASE("Model load verifies SHA256SUMS and names the file that does not match", "[model][checksums]") {
+  fcm::test::TempDir tmp("fcm-model-sums");
+  const fs::path d = tmp / "run";
+  write_run(d, tiny_config());
+  fcm::write_checksums(d, {"config.json", "Mean.npy", "Std.npy"});
+  fcm::write_checksums(d / "stage1", {"model.safetensors"});
+  fcm::write_checksums(d / "stage3", {"config.json", "model.safetensors", "vocabulary.json"});
+  const Generated a = PaperOrbit::load(d).generate("a person walks forward", 20, 5);
+  CHECK(a.features == PaperOrbit::load(shared_run().dir).generate("a person walks forward", 20, 5).features);
+
+  // One flipped bit of the head: refused before any weight is read, naming the file (load_module alone
+  // would accept it, the value being finite).
+  std::string bytes = read_file_bytes(d / "stage3" / "model.safetensors");
+  bytes[bytes.size() - 2] = static_cast<char>(bytes[bytes.size() - 2] ^ 0x10);
+  write_file_atomically(d / "stage3" / "model.safetensors", bytes);
+  CHECK_THROWS_AS(PaperOrbit::load(d), fcm::FormatError);
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }),
+             Catch::Contains("stage3/model.safetensors does not match its checksum in") && Catch::Contains("SHA256SUMS"));
+  CHECK_THAT(message_of([&] { AnyModel::load(d); }), Catch::Contains("stage3/model.safetensors does not match"));
+  fcm::write_checksums(d / "stage3", {"config.json", "model.safetensors", "vocabulary.json"});
+  CHECK_NOTHROW(PaperOrbit::load(d));
+  // The run's statistics are covered too.
+  const std::string std_bytes = read_file_bytes(d / "Std.npy");
+  write_file_atomically(d / "Std.npy", read_file_bytes(d / "Mean.npy"));
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }), Catch::Contains("Std.npy does not match"));
+  write_file_atomically(d / "Std.npy", std_bytes);
+  // A file the manifest does not list (a config.json a user's own loop wrote beside TrainLoop's checkpoint) is
+  // not checked; the checkpoint's weights must be listed.
+  fcm::write_checksums(d / "stage3", {"model.safetensors"});
+  CHECK_NOTHROW(PaperOrbit::load(d));
+  fcm::write_checksums(d / "stage3", {"config.json", "vocabulary.json"});
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }), Catch::Contains("stage3/model.safetensors is not listed in"));
+  // A checkpoint whose save was interrupted is named, with the command that finishes it.
+  fcm::write_checksums(d / "stage3", {"config.json", "model.safetensors", "vocabulary.json"});
+  fs::create_directories(d / "stage3" / fcm::kStagingDir);
+  CHECK_THAT(message_of([&] { PaperOrbit::load(d); }),
+             Catch::Contains("stage3/checkpoint.next") && Catch::Contains("--stage 3 --resume"));
 }
 
 // ---------------------------------------------------------------------------------------------------------

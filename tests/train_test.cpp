@@ -247,9 +247,43 @@ TEMPLATE_TEST_CASE("train resume from a checkpoint is bit-exact", "[train][resum
     fs::copy_file(dir / "later" / "model.safetensors", dir / "model.safetensors", fs::copy_options::overwrite_existing);
     Autoencoder<R> f(cfg.model);
     Trainer<R, data::BandaiDataset> tf(cfg, 1, f, batcher, loss);
+    // SHA256SUMS catches the swapped file first; without it (a checkpoint of an older version) the steps recorded
+    // in the files still do.
+    CHECK_THROWS_WITH(tf.load(dir), Catch::Contains("model.safetensors does not match its checksum"));
+    fs::remove(dir / fcm::kChecksumFile);
     CHECK_THROWS_WITH(tf.load(dir), Catch::Contains("interrupted save"));
   }
   fs::remove_all(dir);
+}
+
+TEST_CASE("train stops at the first non-finite loss before the update, naming step and loss", "[train][numerics]") {
+  const RealData& d = real_data();
+  TrainConfig cfg = tiny_config();
+  cfg.optim.lr = 1e30;  // one AdamW step moves every parameter by ~1e30: the next forward overflows float
+  cfg.optim.min_lr = 0;
+  cfg.optim.warmup_steps = 0;
+  cfg.optim.clip = 0;
+  const data::Batcher<data::BandaiDataset> batcher(*d.dataset, batch_config(cfg), &d.norm);
+  const KinematicLoss<float> loss(cfg.loss.stage1, d.norm);
+  Autoencoder<HybridRepr<float>> m(cfg.model);
+  initialize<float>(m, cfg.seed);
+  Trainer<HybridRepr<float>, data::BandaiDataset> t(cfg, 1, m, batcher, loss);
+  t.train_step();
+  const auto before = snapshot(m);
+  const auto adam_before = t.optimizer().state();
+  std::string message;
+  try {
+    for (int s = 0; s < 3; ++s) t.train_step();
+  } catch (const fcm::NumericalError& e) {
+    message = e.what();
+  }
+  CHECK_THAT(message, Catch::Contains("stage 1 step 2: the loss '") && Catch::Contains("stopped before the update"));
+  CHECK(t.step() == 1);
+  for (const auto& [name, v] : snapshot(m)) {
+    INFO(name);
+    CHECK(before.at(name) == v);  // no half step: the parameters of the last good step
+  }
+  for (const auto& [name, st] : t.optimizer().state()) CHECK(adam_before.at(name).exp_avg == st.exp_avg);
 }
 
 // The whole distillation objective of one stage-1 step, differentiated by forward_backward, against central

@@ -142,15 +142,14 @@ struct GenerateArgs {
 };
 
 void run_generate(const GenerateArgs& a) {
-  std::vector<std::string> files;
-  for (const std::string& o : a.out) {
-    check_output(o, {".bvh", ".npy", ".html"}, "--out must be a .bvh, .html, .npy file");
-    for (Index k = 0; k < a.batch; ++k) files.push_back(a.batch > 1 ? numbered(o, k) : o);
-  }
   {
+    // Distinct --out files have distinct numbered names (FILE_k.ext), so only the given names need checking;
+    // nothing here grows with --batch before the model has said the batch fits (Model::generation_bytes).
     std::set<std::string> seen;
-    for (const std::string& f : files)
-      if (!seen.insert(fs::weakly_canonical(f).string()).second) throw UsageError("--out " + f + " is given twice");
+    for (const std::string& o : a.out) {
+      check_output(o, {".bvh", ".npy", ".html"}, "--out must be a .bvh, .html, .npy file");
+      if (!seen.insert(fs::weakly_canonical(o).string()).second) throw UsageError("--out " + o + " is given twice");
+    }
   }
   if (a.features && std::none_of(a.out.begin(), a.out.end(), [](const std::string& o) { return lower_extension(o) == ".npy"; }))
     throw UsageError("--features applies to .npy outputs only, and no --out is a .npy file");
@@ -184,6 +183,7 @@ void run_generate(const GenerateArgs& a) {
                 << " (read as <unk>; it knows the words of its training captions, stage3/vocabulary.json)" << std::endl;
     }
   }
+  model.check_memory(a.batch, frames);
   std::vector<fcm::GenerateRequest> req;
   for (Index k = 0; k < a.batch; ++k) req.push_back({a.text, frames, a.seed + static_cast<std::uint64_t>(k)});
   fcm::GenerateOptions opt;
@@ -197,9 +197,7 @@ void run_generate(const GenerateArgs& a) {
   for (const std::string& o : a.out) {
     const std::string ext = lower_extension(o);
     for (Index k = 0; k < a.batch; ++k) {
-      const fcm::Generated& g = out[static_cast<size_t>(k)];
-      if (!g.joints.allFinite() || !g.features.allFinite())
-        throw fcm::FormatError("the model generated non-finite values (seed " + std::to_string(g.seed) + ")");
+      const fcm::Generated& g = out[static_cast<size_t>(k)];  // finite: Model::generate refuses a NaN
       const std::string file = a.batch > 1 ? numbered(o, k) : o;
       if (ext == ".npy") {
         staged.add(file, [&](const fs::path& p) {

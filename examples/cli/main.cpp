@@ -19,6 +19,7 @@
 #include "common.hpp"
 
 #include <algorithm>
+#include <csignal>
 #include <exception>
 #include <iostream>
 #include <new>
@@ -52,6 +53,9 @@ int fail(const std::string& message, int code) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  // A file-size limit (ulimit -f, or a quota that signals) must fail the write with EFBIG, which every writer
+  // reports as an error naming the file, instead of killing the process between two files of a checkpoint.
+  std::signal(SIGXFSZ, SIG_IGN);
   CLI::App app{"flowcomotion: convert motions between BVH, SMPL-22 joints and HumanML3D features, view them, train the "
                "motion representation and reconstruct motions with it",
                "flowcomotion"};

@@ -1,12 +1,14 @@
-// flowcomotion train --stage {1|2|3} --config FILE --data DIR --out DIR [--resume]
+// flowcomotion train --stage {1|2|3} --config FILE --data DIR --out DIR [--resume] [--stop-at STEP]
 //
 // Representation stage 1 (encoder + representation + decoder) or 2 (decoder fine-tuning, stage 1's model
 // from OUT/stage1) on the training split of a Bandai-Namco data root DIR (dataset-1/, dataset-2/); features
 // are cached in OUT/cache. OUT gets config.json, Mean.npy / Std.npy (statistics of the stage 1 training
-// features), stageN/{model,optimizer}.safetensors and stageN/log.csv; progress goes to stderr. --resume
-// continues stage N bit-exactly from its checkpoint. Stage 3 trains the text encoder and the flow head
-// (config "flow") on OUT's frozen stage 2 model (stage 1 if there is none) into OUT/stage3, logging the
-// held-out flow loss of the test takes.
+// features), stageN/{model,optimizer}.safetensors and stageN/log.csv, and SHA256SUMS beside them; progress goes
+// to stderr. --resume continues stage N bit-exactly from its checkpoint: killed anywhere, even while writing
+// one (fcm/io/checksums.hpp), the run resumed ends with the parameters of an uninterrupted one. A NaN or inf
+// stops it before the update, naming the step and the tensor; --stop-at STEP ends a session early. Stage 3
+// trains the text encoder and the flow head (config "flow") on OUT's frozen stage 2 model (stage 1 if there
+// is none) into OUT/stage3, logging the held-out flow loss of the test takes.
 //
 // DIR may instead be a HumanML3D-format root (new_joint_vecs/, texts/, train.txt, ...; recognised by
 // new_joint_vecs/ or train.txt; e.g. written by `flowcomotion prepare-dataset`): its train split is read with
@@ -26,14 +28,17 @@
 #include "fcm/data/humanml3d.hpp"
 #include "fcm/data/prepare.hpp"
 #include "fcm/io/atomic_file.hpp"
+#include "fcm/io/checksums.hpp"
 #include "fcm/io/npy.hpp"
 #include "fcm/motion/features.hpp"
-#include "fcm/run/config.hpp"
 #include "fcm/run/components.hpp"
+#include "fcm/run/config.hpp"
+#include "fcm/run/directory.hpp"
 #include "fcm/train/flow_stage.hpp"
 #include "fcm/train/trainer.hpp"
 
 #include <algorithm>
+#include <charconv>
 #include <cmath>
 #include <fstream>
 #include <type_traits>
@@ -52,7 +57,11 @@ struct TrainArgs {
   int stage = 1;
   std::string config, data, out;
   bool resume = false;
+  std::int64_t stop_at = -1;  // --stop-at: the last step of this invocation (-1: the config's optim.steps)
 };
+
+// The step this invocation stops after: --stop-at (checkpointed there, to continue with --resume), else the end.
+std::int64_t stop_step(const TrainArgs& a, std::int64_t steps) { return a.stop_at < 0 ? steps : std::min(a.stop_at, steps); }
 
 // A HumanML3D root's split (at most max_clips entries, in the dataset's order) as a Batcher source, with the
 // caption(i, v) that stage 3's vocabulary reads. The dataset must outlive it.
@@ -112,8 +121,36 @@ void write_statistics(const fs::path& out, const DS& ds) {
   fcm::save_npy((out / "Std.npy").string(), sf, {D});
 }
 
+// Resuming at `step`: the log's rows after it (steps the killed run took past its last checkpoint, and a row
+// cut short by the kill) are dropped, so the resumed run's rows follow on without duplicates.
+void trim_log(const fs::path& file, std::int64_t step) {
+  std::error_code ec;
+  if (!fs::is_regular_file(file, ec)) return;
+  const std::string text = fcm::read_file_bytes(file);
+  std::string kept;
+  size_t b = 0;
+  bool header = true;
+  while (b < text.size()) {
+    const size_t e = text.find('\n', b);
+    if (e == std::string::npos) break;  // an unterminated last row was being written when the run died
+    const std::string line = text.substr(b, e - b + 1);
+    b = e + 1;
+    if (header) {
+      kept += line;
+      header = false;
+      continue;
+    }
+    long long row_step = -1;
+    const auto r = std::from_chars(line.data(), line.data() + line.size(), row_step);
+    if (r.ec != std::errc() || *r.ptr != ',' || row_step > step) break;
+    kept += line;
+  }
+  if (kept.size() != text.size()) fcm::write_file_atomically(file, kept);
+}
+
 // stageN/log.csv, appended to when resuming.
-std::ofstream open_log(const fs::path& stage_dir, bool resume) {
+std::ofstream open_log(const fs::path& stage_dir, bool resume, std::int64_t step) {
+  if (resume) trim_log(stage_dir / "log.csv", step);
   std::ofstream csv(stage_dir / "log.csv", resume ? std::ios::app : std::ios::trunc);
   if (!csv) throw fcm::IoError((stage_dir / "log.csv").string() + ": cannot open for writing");
   csv.seekp(0, std::ios::end);
@@ -139,6 +176,7 @@ void train_with(const tr::TrainConfig& cfg, const TrainArgs& a, const DS& ds) {
   if (a.stage == 1 && !a.resume) {
     if constexpr (std::is_same_v<DS, BandaiDataset>) write_statistics(out, ds);
     else write_humanml3d_statistics(out, a.data, ds);
+    fcm::write_checksums(out, {fcm::run::kConfigFile, fcm::run::kMeanFile, fcm::run::kStdFile});
   }
   const motion::Normalizer norm = run_normalizer(out, cfg.data.feat_bias);
   fcm::data::BatchConfig bc;
@@ -154,10 +192,10 @@ void train_with(const tr::TrainConfig& cfg, const TrainArgs& a, const DS& ds) {
   tr::Trainer<R, DS> trainer(cfg, a.stage, model, batcher, loss);
   if (a.resume) trainer.load(stage_dir);
   fs::create_directories(stage_dir);
-  std::ofstream csv = open_log(stage_dir, a.resume);
+  std::ofstream csv = open_log(stage_dir, a.resume, trainer.step());
   trainer.set_log(&csv);
   trainer.set_progress(&std::cerr);
-  trainer.run(cfg.optim.steps, stage_dir);
+  trainer.run(stop_step(a, cfg.optim.steps), stage_dir);
 }
 
 // Every training step frees and re-allocates tens of MB of saved forward state. glibc hands such blocks back
@@ -201,13 +239,14 @@ void train_flow_with(const tr::TrainConfig& cfg, const TrainArgs& a, const tr::L
     head.set_latent_statistics(mean, sd);
   }
   tr::FlowTrainer<Block, DS, G> trainer(cfg, encode, head, batcher, &heldout);
+  trainer.keep_in_checkpoint(fcm::run::kConfigFile);
   if (a.resume) trainer.load(stage_dir);
   fs::create_directories(stage_dir);
   if (!a.resume) fcm::write_file_atomically(stage_dir / "config.json", tr::to_json(cfg).dump(2) + "\n");
-  std::ofstream csv = open_log(stage_dir, a.resume);
+  std::ofstream csv = open_log(stage_dir, a.resume, trainer.step());
   trainer.set_log(&csv);
   trainer.set_progress(&std::cerr);
-  trainer.run(cfg.flow.optim.steps, stage_dir);
+  trainer.run(stop_step(a, cfg.flow.optim.steps), stage_dir);
 }
 
 template <class R, class DS>
@@ -229,6 +268,7 @@ void train_stage3_with(const tr::TrainConfig& cfg, const TrainArgs& a, const DS&
 // configuration describes; and a stage is only resumed, never overwritten.
 void check_run_directory(const tr::TrainConfig& cfg, const TrainArgs& a) {
   const fs::path out = a.out, stage_dir = out / ("stage" + std::to_string(a.stage));
+  fcm::recover_staged_files(stage_dir);  // a checkpoint whose save was killed: completed or dropped here
   if (a.resume && !fs::exists(stage_dir / "model.safetensors"))
     throw UsageError("--resume: no checkpoint in " + stage_dir.string());
   if (!a.resume && fs::exists(stage_dir / "model.safetensors"))
@@ -351,6 +391,9 @@ void add_train(CLI::App& app) {
   cmd->get_option("--data")->description("data root: a Bandai-Namco root (dataset-1/, dataset-2/) or a HumanML3D-format folder (new_joint_vecs/, train.txt)");
   cmd->add_option("--out", a->out, "run directory (config, statistics, cache, checkpoints, logs)")->required();
   cmd->add_flag("--resume", a->resume, "continue the stage from its checkpoint in OUT");
+  cmd->add_option("--stop-at", a->stop_at,
+                  "stop after this step with a checkpoint (the schedule stays the config's); continue later with --resume")
+      ->check(CLI::PositiveNumber);
   cmd->callback([a] { run_train(*a); });
 }
 

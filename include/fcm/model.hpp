@@ -27,10 +27,21 @@
 // randomness. Diffusion's DDPM / DDIM eta > 0 also draws step noise for the whole batch from one stream
 // seeded by all the batch's seeds, so there a batch is not the same as its requests one by one.
 // Same seed, inputs, options and thread count: bit-identical output.
+//
+// Threads. Every const member (generate, generate_batch, coverage, generation_bytes, the const accessors)
+// may be called from any number of threads at once on one Model or AnyModel: a call keeps its workspaces
+// to itself and only reads the weights (the pinned packed copy included), and the thread pool a model with
+// set_threads(k > 1) uses serialises the calls that reach it. Concurrent calls give exactly the bytes of the
+// same calls one by one (tests/model_test.cpp, also under ThreadSanitizer: docs/reliability.md). The
+// non-const members (set_threads, the writable head(), autoencoder(), representation()) change what those
+// calls read: call them only while no other thread uses the model, as for any standard container.
+// Errors: a motion with a NaN or inf (extreme weights can overflow) is a NumericalError, never returned;
+// a batch whose buffers would not fit in the available memory is a ConfigError before anything is allocated.
 #pragma once
 
 #include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
+#include "fcm/core/memory.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/flow/blocks.hpp"
 #include "fcm/flow/concepts.hpp"
@@ -58,6 +69,7 @@
 #include <cstdint>
 #include <filesystem>
 #include <functional>
+#include <limits>
 #include <map>
 #include <memory>
 #include <optional>
@@ -160,10 +172,13 @@ class Model {
 
   // A run directory written by `flowcomotion train` (stages 1, optionally 2, and 3; its layout is
   // fcm/run/directory.hpp's), using stage 2's autoencoder when there is one.
-  // Throws IoError for a missing directory or file, FormatError / ConfigError (from the readers) for a
-  // corrupt one, ConfigError when the run's representation, block or training objective
-  // is not this type's; every message names the file.
+  // Throws IoError for a missing directory or file; FormatError / ConfigError (from the readers) for a
+  // corrupt one or one that does not match its directory's SHA256SUMS (run::verify_run_checksums);
+  // ConfigError when the run's representation, block or training objective is not this type's. Every
+  // message names the file.
   static Model load(const std::filesystem::path& dir) {
+    run::require_directory(dir);
+    run::verify_run_checksums(dir);
     const auto [recorded, cfg] = run::load_configs(dir);
     const std::string repr_name(run::name_of<R>()), block_name(run::name_of<Block>()),
         objective_name(run::name_of<Generator>());
@@ -266,6 +281,10 @@ class Model {
     if (!(std::isfinite(scale) && scale >= 0))
       throw ConfigError("Model::generate: cfg_scale must be finite and >= 0, got " + std::to_string(scale));
     Generator gen = Traits::make(cfg_.flow, steps, scale);
+    check_memory(static_cast<Index>(requests.size()),
+                 std::max_element(requests.begin(), requests.end(), [](const Request& x, const Request& y) {
+                   return x.frames < y.frames;
+                 })->frames);
 
     const Index B = static_cast<Index>(requests.size());
     std::vector<std::string> captions;
@@ -313,11 +332,56 @@ class Model {
       g.unknown_words = std::move(unknown[static_cast<size_t>(b)]);
       g.features = y.middleRows(b * frames.time, r.frames).template cast<double>();
       norm_->denormalize(g.features);
+      // Weights that are finite but extreme can overflow on the way: such a motion is an error, never output.
+      const Index bad = detail::first_nonfinite(g.features.data(), g.features.size());
+      if (bad >= 0)
+        throw NumericalError("Model::generate: the motion for \"" + r.text + "\" (seed " + std::to_string(r.seed) +
+                             ") has a non-finite value (" + detail::nonfinite_name(g.features.data()[bad]) + ") at frame " +
+                             std::to_string(bad / g.features.cols()) + ", feature " + std::to_string(bad % g.features.cols()) +
+                             " (the model's weights or the sampling settings make it overflow)");
       g.joints = motion::recover_from_ric(g.features);
+      if (detail::first_nonfinite(g.joints.data(), g.joints.size()) >= 0)
+        throw NumericalError("Model::generate: the joints recovered for \"" + r.text + "\" (seed " + std::to_string(r.seed) +
+                             ") have a non-finite value (the model's weights or the sampling settings make it overflow)");
     }
     times.decoding = model_detail::seconds_since(t0);
     for (Generated& g : out) g.seconds = times;
     return out;
+  }
+
+  // The memory generate_batch needs beyond the loaded model for `batch` motions of `frames` frames: per
+  // sample, the larger of the sampling phase (one flow block's working set for the guided and unguided rows,
+  // and every block's text keys and values) and the decoding phase (the decoder's frame-rate buffers and the
+  // results, features and joints in double); plus the flow network's step-memo allowance (its
+  // step_memo_limit()). Against the growth of the peak resident memory of models/flowcomotion-small
+  // (docs/reliability.md): +8% at 128 motions of 256 frames, more at small batches (the allowance), so it
+  // is meant for what it is used for: generate_batch refuses a batch whose estimate exceeds
+  // available_memory_bytes() (fcm/core/memory.hpp), before allocating any of it.
+  std::uint64_t generation_bytes(Index batch, Index frames) const {
+    const auto u = [](Index v) { return static_cast<std::uint64_t>(std::max<Index>(v, 0)); };
+    const std::uint64_t S = sizeof(Scalar), n = u((frames + kVaeDownsample - 1) / kVaeDownsample), T = u(frames);
+    const std::uint64_t d = u(cfg_.flow.d_model), heads = u(cfg_.flow.heads), L = u(cfg_.flow.text.max_tokens);
+    const std::uint64_t flow_rows = 2;  // classifier-free guidance runs every sample twice
+    const std::uint64_t sampling =
+        flow_rows * S * (n * d * (4 + u(cfg_.flow.mlp_ratio)) + heads * n * (n + L) + u(cfg_.flow.depth) * 2 * L * d);
+    const std::uint64_t decoding = T * (motion::kFeatureDim + 66) * sizeof(double) + T * motion::kFeatureDim * S +
+                                   T * u(cfg_.model.d_model) * 2 * S;
+    const std::uint64_t per_sample = std::max(sampling, decoding);
+    const std::uint64_t b = u(batch), memo = head_->network().step_memo_limit();
+    constexpr std::uint64_t kMax = std::numeric_limits<std::uint64_t>::max();
+    return per_sample > 0 && b > (kMax - memo) / per_sample ? kMax : b * per_sample + memo;
+  }
+
+  // ConfigError when generation_bytes(batch, frames) exceeds the memory available to the process (nothing is
+  // allocated); generate_batch calls it, and a caller about to build `batch` requests can call it first.
+  void check_memory(Index batch, Index frames) const {
+    const std::optional<std::uint64_t> available = available_memory_bytes();
+    if (!available) return;
+    const std::uint64_t need = generation_bytes(batch, frames);
+    if (need > *available)
+      throw ConfigError("Model::generate: " + std::to_string(batch) + " motions of " + std::to_string(frames) +
+                        " frames need about " + bytes_text(need) + " for sampling and decoding, more than the " +
+                        bytes_text(*available) + " this process has available: generate them in smaller batches");
   }
 
   // Threads each velocity evaluation is split between (the flow network's runtime setting; 1 by default).
@@ -444,6 +508,8 @@ class AnyModel {
   }
   Index min_frames() const { return impl_->min_frames(); }
   Index max_frames() const { return impl_->max_frames(); }
+  std::uint64_t generation_bytes(Index batch, Index frames) const { return impl_->generation_bytes(batch, frames); }
+  void check_memory(Index batch, Index frames) const { impl_->check_memory(batch, frames); }
   const run::TrainConfig& config() const { return impl_->config(); }
   const std::string& solver() const { return solver_; }
   // "hybrid representation (stage 2), orbit block, flow matching, euler"
@@ -458,6 +524,8 @@ class AnyModel {
     virtual std::vector<Generated> generate_batch(const std::vector<Request>&, const Options&) const = 0;
     virtual Index min_frames() const = 0;
     virtual Index max_frames() const = 0;
+    virtual std::uint64_t generation_bytes(Index batch, Index frames) const = 0;
+    virtual void check_memory(Index batch, Index frames) const = 0;
     virtual const run::TrainConfig& config() const = 0;
     virtual std::string description() const = 0;
     virtual void set_threads(int) = 0;
@@ -471,6 +539,8 @@ class AnyModel {
     }
     Index min_frames() const override { return model.min_frames(); }
     Index max_frames() const override { return model.max_frames(); }
+    std::uint64_t generation_bytes(Index batch, Index frames) const override { return model.generation_bytes(batch, frames); }
+    void check_memory(Index batch, Index frames) const override { model.check_memory(batch, frames); }
     const run::TrainConfig& config() const override { return model.config(); }
     std::string description() const override {
       return model.config().representation + " representation (stage " +

@@ -41,6 +41,12 @@ struct FormatError : Error {
   using Error::Error;
 };
 
+// A computation produced NaN or infinity where a finite value is required: a training loss or gradient (the
+// step and the tensor are named, and training stops before the update), or a generated motion.
+struct NumericalError : Error {
+  using Error::Error;
+};
+
 // The operating system refused: a file could not be opened, read, written, synced or renamed.
 struct IoError : Error {
   using Error::Error;

@@ -42,6 +42,7 @@
 #include <sstream>
 #include <string>
 #include <tuple>
+#include <utility>
 #include <vector>
 
 namespace fcm::inline FCM_ABI::train {
@@ -124,7 +125,7 @@ inline EvaluatorTrainConfig load_evaluator_config(const std::filesystem::path& f
   nlohmann::json j;
   try {
     j = nlohmann::json::parse(in);
-  } catch (const nlohmann::json::parse_error& e) {
+  } catch (const nlohmann::json::exception& e) {
     throw ConfigError(where + ": not valid JSON (" + e.what() + ")");
   }
   return parse_evaluator_config(j, where);
@@ -193,6 +194,11 @@ struct EvaluatorStepRecord {
   double heldout_top1 = -1, heldout_top3 = -1, heldout_mm_dist = -1;  // -1: not evaluated at this step
   double lr = 0, grad_norm = 0, frames_per_s = 0;
 };
+
+// The terms the loop checks for NaN / inf (TrainLoop, train/trainer.hpp).
+inline std::vector<std::pair<const char*, double>> loss_terms(const EvaluatorStepRecord& r) {
+  return {{"pos", r.pos}, {"neg", r.neg}, {"contrastive", r.loss}};
+}
 
 inline std::string csv_row(const EvaluatorStepRecord& r) {
   std::ostringstream o;

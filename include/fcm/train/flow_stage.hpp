@@ -49,6 +49,7 @@
 #include <sstream>
 #include <string>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 namespace fcm::inline FCM_ABI::train {
@@ -106,6 +107,9 @@ struct FlowStepRecord {
   double heldout = std::numeric_limits<double>::quiet_NaN();  // NaN: not evaluated at this step
   double lr = 0, grad_norm = 0, frames_per_s = 0;
 };
+
+// The loss the loop checks for NaN / inf (TrainLoop, train/trainer.hpp).
+inline std::vector<std::pair<const char*, double>> loss_terms(const FlowStepRecord& r) { return {{"flow", r.loss}}; }
 
 inline const char* flow_csv_header() { return "step,loss,heldout_loss,lr,grad_norm,frames_per_s"; }
 

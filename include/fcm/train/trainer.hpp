@@ -8,8 +8,10 @@
 // the whole run is a function of (config, data, step) and a resumed run needs only the parameters, the AdamW
 // state and the step: no RNG stream is saved. (fcm::Rng's Box-Muller spare is private, so it could not be.)
 //
-// Checkpoint directory, each file written atomically, in this order (the step is recorded in every
-// safetensors file and checked to agree on load, so a crash between two writes is detected, not resumed):
+// Checkpoint directory: each checkpoint is written whole into checkpoint.next/ and committed by replacing
+// SHA256SUMS (fcm/io/checksums.hpp), so a process killed anywhere leaves this checkpoint or the previous one,
+// never a mix; load() completes or drops an interrupted commit and verifies every file against SHA256SUMS.
+// The step is also recorded in every safetensors file and checked to agree on load. The files:
 //   optimizer.safetensors  "adamw.<param>.exp_avg" / ".exp_avg_sq" [rows, cols]; metadata = the model's,
 //                          adamw.steps and "adamw.<param>.step" (the student head's are "distill.student_head.*")
 //   the stage's own files  Trainer, stage 1 with distillation only: distill.safetensors, the Distiller (teacher
@@ -26,6 +28,7 @@
 #include "fcm/data/hash.hpp"
 #include "fcm/data/humanml3d.hpp"
 #include "fcm/io/checkpoint.hpp"
+#include "fcm/io/checksums.hpp"
 #include "fcm/motion/bvh_map.hpp"
 #include "fcm/motion/features.hpp"
 #include "fcm/optim/adamw.hpp"
@@ -46,6 +49,7 @@
 #include <string_view>
 #include <tuple>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 namespace fcm::inline FCM_ABI::train {
@@ -129,6 +133,7 @@ template <class Source>
 class EpochPlan {
  public:
   EpochPlan(const data::Batcher<Source>& batcher, std::string who) : batcher_(batcher), who_(std::move(who)) {}
+  const std::string& who() const { return who_; }
 
   // The batch of step s: (epoch, k, the indices of batch k of that epoch's plan).
   std::tuple<std::uint64_t, size_t, const std::vector<size_t>&> locate(std::int64_t s) {
@@ -186,7 +191,21 @@ class TrainLoop {
     auto&& trained = self().trained();
     zero_grad<T>(trained);
     Record rec = self().forward_backward(batch, rng, s);
-    rec.grad_norm = optim_.clip > 0 ? clip_grad_norm<T>(trained, optim_.clip) : grad_norm<T>(trained);
+    // A NaN or inf stops the run here, before the update: the parameters, the optimiser state and every
+    // checkpoint on disk stay those of the last good step.
+    for (const auto& [name, value] : loss_terms(rec))
+      if (!std::isfinite(value))
+        throw NumericalError(who() + " stage " + std::to_string(stage_) + " step " + std::to_string(s + 1) + ": the loss '" + name + "' is " +
+                             fcm::detail::nonfinite_name(value) + "; stopped before the update (the last checkpoint is unchanged)");
+    const double norm = grad_norm<T>(trained);
+    if (!std::isfinite(norm)) {
+      const auto bad = first_nonfinite_gradient<T>(trained);
+      throw NumericalError(who() + " stage " + std::to_string(stage_) + " step " + std::to_string(s + 1) + ": the gradient of '" + (bad ? bad->name : "?") +
+                           "' is " + fcm::detail::nonfinite_name(bad ? bad->value : norm) + " at flat index " +
+                           std::to_string(bad ? bad->index : 0) + " (the losses are finite); stopped before the update "
+                           "(the last checkpoint is unchanged)");
+    }
+    rec.grad_norm = optim_.clip > 0 ? clip_grad_norm_given<T>(trained, optim_.clip, norm) : norm;
     rec.lr = schedule_(s);
     adamw_.set_lr(rec.lr);
     adamw_.step(trained);
@@ -212,20 +231,41 @@ class TrainLoop {
     if (!dir.empty()) save(dir);
   }
 
+  // Writes the checkpoint as one StagedFiles generation (fcm/io/checksums.hpp): killed at any moment, dir
+  // holds this checkpoint or the previous one whole, with a SHA256SUMS that covers it. On a write error (a
+  // full disk) the previous checkpoint stays as it was and the IoError says so.
   void save(const std::filesystem::path& dir) {
-    std::filesystem::create_directories(dir);
     ModuleSaveOptions mo;
     mo.dtype = detail::exact_dtype<T>();
     mo.metadata = {{"step", std::to_string(step_)}, {"stage", std::to_string(stage_)}, {"format", "fcm-train-1"}};
     self().add_metadata(mo.metadata);
-    detail::save_adamw<T>(dir / "optimizer.safetensors", adamw_, mo.metadata);
-    self().save_own_files(dir, mo);
-    save_module<T>(dir / "model.safetensors", self().saved(), mo);
+    try {
+      StagedFiles staged(dir);
+      const std::filesystem::path& s = staged.staging();
+      detail::save_adamw<T>(s / "optimizer.safetensors", adamw_, mo.metadata);
+      self().save_own_files(s, mo);
+      save_module<T>(s / "model.safetensors", self().saved(), mo);
+      staged.commit(kept_);
+    } catch (const IoError& e) {
+      throw IoError(std::string(e.what()) + " (the checkpoint of step " + std::to_string(step_) +
+                    " was not written; " + dir.string() + " keeps the previous one)");
+    }
   }
 
-  // Restores parameters, AdamW state and the step from dir (written by save() of the same stage).
+  // Files of the checkpoint directory the caller writes once (stage 3's config.json) that every checkpoint's
+  // SHA256SUMS covers unchanged.
+  void keep_in_checkpoint(std::string name) { kept_.push_back(std::move(name)); }
+
+  // Restores parameters, AdamW state and the step from dir (written by save() of the same stage), after
+  // finishing or undoing a save that was interrupted and verifying the files against SHA256SUMS.
   // Parameters last: load_module is all-or-nothing, so on a refused checkpoint the model is unchanged.
   void load(const std::filesystem::path& dir) {
+    recover_staged_files(dir);
+    if (const auto sums = read_checksums(dir)) {
+      std::vector<std::string> names;
+      for (const auto& [name, hex] : *sums) names.push_back(name);
+      verify_checksums(dir, names, "checkpoint '" + dir.string() + "'");
+    }
     detail::LoadedAdamW<T> opt = detail::load_adamw<T>(dir / "optimizer.safetensors", stage_);
     self().load_own_files(dir, opt.step);
     const std::filesystem::path mp = dir / "model.safetensors";
@@ -276,6 +316,8 @@ class TrainLoop {
                << " frames/s  ETA " << eta << " s" << std::defaultfloat << std::endl;
   }
 
+  const std::string& who() const { return plan_.who(); }
+
   const data::Batcher<Source>& batcher_;
   WarmupCosineSchedule schedule_;
   AdamW<T> adamw_;
@@ -285,6 +327,7 @@ class TrainLoop {
   std::ostream* progress_ = nullptr;
   std::chrono::steady_clock::time_point run_start_ = std::chrono::steady_clock::now();
   std::int64_t run_first_ = 0;
+  std::vector<std::string> kept_;
 };
 
 
@@ -293,6 +336,14 @@ struct StepRecord {
   StepLosses losses;
   double lr = 0, grad_norm = 0, frames_per_s = 0;
 };
+
+// The terms the loop checks for NaN / inf after each forward-backward, components first so that the message
+// names the one that failed (found by argument-dependent lookup, like csv_row).
+inline std::vector<std::pair<const char*, double>> loss_terms(const StepRecord& r) {
+  const StepLosses& l = r.losses;
+  return {{"rec", l.rec}, {"fk", l.fk}, {"vel", l.vel}, {"acc", l.acc}, {"jerk", l.jerk}, {"global", l.global},
+          {"commit", l.commit}, {"kl", l.kl}, {"dis", l.dis}, {"total", l.total}};
+}
 
 inline const char* csv_header() {
   return "step,loss,rec,fk,vel,acc,jerk,global,commit,kl,dis,dis_weight,usage,perplexity,lr,grad_norm,frames_per_s";
