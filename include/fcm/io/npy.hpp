@@ -20,6 +20,7 @@
 #include "fcm/detail/xtensor.hpp"
 #undef FCM_DETAIL_XTENSOR_ALLOWED
 
+#include <algorithm>
 #include <cstdint>
 #include <cstring>
 #include <filesystem>
@@ -292,6 +293,9 @@ NpyArray<T> parse_npy(std::string_view bytes, const std::string& source, const N
     throw FormatError(where + "header field 'descr' is '" + h.descr + "' but integers were requested");
   NpyArray<T> out;
   out.shape = h.shape;
+  // An empty array has no values to read; xtensor's view of one with large other dimensions overflows its
+  // stride arithmetic (found by fuzzing), so it is not asked.
+  if (std::find(h.shape.begin(), h.shape.end(), Index(0)) != h.shape.end()) return out;
   if (h.descr == "<f4") detail::convert_npy(detail::xtensor_load<float>(bytes, h), out.data, where, h);
   else if (h.descr == "<f8") detail::convert_npy(detail::xtensor_load<double>(bytes, h), out.data, where, h);
   else if (h.descr == "<i4") detail::convert_npy(detail::xtensor_load<std::int32_t>(bytes, h), out.data, where, h);
