@@ -28,7 +28,9 @@
 #include "fcm/motion/skeleton.hpp"
 #include "fcm/viz/html_viewer.hpp"
 
+#include <charconv>
 #include <cmath>
+#include <fstream>
 #include <iomanip>
 #include <sstream>
 
@@ -271,6 +273,45 @@ fs::path run_model_file(const fs::path& dir, const std::string& option, int stag
 
 motion::Normalizer run_normalizer(const fs::path& dir, double feat_bias) {
   return motion::Normalizer::load(dir / "Mean.npy", dir / "Std.npy").with_feature_bias(feat_bias);
+}
+
+// Resuming at `step`: the log's rows after it (steps the killed run took past its last checkpoint, and a row
+// cut short by the kill) are dropped, so the resumed run's rows follow on without duplicates.
+namespace {
+
+void trim_training_log(const fs::path& file, std::int64_t step) {
+  std::error_code ec;
+  if (!fs::is_regular_file(file, ec)) return;
+  const std::string text = fcm::read_file_bytes(file);
+  std::string kept;
+  size_t b = 0;
+  bool header = true;
+  while (b < text.size()) {
+    const size_t e = text.find('\n', b);
+    if (e == std::string::npos) break;  // an unterminated last row was being written when the run died
+    const std::string line = text.substr(b, e - b + 1);
+    b = e + 1;
+    if (header) {
+      kept += line;
+      header = false;
+      continue;
+    }
+    long long row_step = -1;
+    const auto r = std::from_chars(line.data(), line.data() + line.size(), row_step);
+    if (r.ec != std::errc() || *r.ptr != ',' || row_step > step) break;
+    kept += line;
+  }
+  if (kept.size() != text.size()) fcm::write_file_atomically(file, kept);
+}
+
+}  // namespace
+
+std::ofstream open_training_log(const fs::path& file, bool resume, std::int64_t step) {
+  if (resume) trim_training_log(file, step);
+  std::ofstream csv(file, resume ? std::ios::app : std::ios::trunc);
+  if (!csv) throw fcm::IoError(file.string() + ": cannot open for writing");
+  csv.seekp(0, std::ios::end);
+  return csv;
 }
 
 }  // namespace fcm_cli

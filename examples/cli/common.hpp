@@ -14,7 +14,9 @@
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
 
+#include <cstdint>
 #include <filesystem>
+#include <fstream>
 #include <functional>
 #include <memory>
 #include <optional>
@@ -88,6 +90,10 @@ void writing(const std::string& out, F&& write) {
 }
 
 void write_text(const std::string& out, const std::string& text);  // atomically, as writing() names OUT
+
+// A training command's CSV log: truncated for a new run; for a resumed one (at the checkpoint's `step`), the
+// rows past that step (written by a killed run after its last checkpoint) are dropped, then appended to.
+std::ofstream open_training_log(const fs::path& file, bool resume, std::int64_t step);
 
 void require_finite(const Matrix<double>& m, const std::string& what);  // ShapeError naming the first bad entry
 

@@ -33,6 +33,7 @@
 #include "fcm/eval/metrics.hpp"
 #include "fcm/eval/t2m_evaluator.hpp"
 #include "fcm/io/atomic_file.hpp"
+#include "fcm/io/checksums.hpp"
 #include "fcm/io/sha256.hpp"
 #include "fcm/model.hpp"
 #include "fcm/motion/features.hpp"
@@ -103,6 +104,7 @@ void run_train_evaluator(const TrainEvaluatorArgs& a) {
   if (!fcm::data::is_humanml3d_root(root))
     throw UsageError("--data " + a.data + ": not a HumanML3D-format root (new_joint_vecs/ and train.txt); "
                      "make one with flowcomotion prepare-dataset");
+  fcm::recover_staged_files(ckpt);  // a checkpoint whose save was killed: completed or dropped here
   if (!a.resume && fs::exists(ckpt))
     throw UsageError("--out " + a.out + ": holds a checkpoint already; pass --resume to continue it");
   if (a.resume && !fs::exists(ckpt / "model.safetensors"))
@@ -137,7 +139,7 @@ void run_train_evaluator(const TrainEvaluatorArgs& a) {
   fs::create_directories(out);
   if (a.resume) trainer.load(ckpt);
   write_text((out / "train_config.json").string(), tr::to_json(cfg).dump(1) + "\n");
-  std::ofstream csv(out / "log.csv", a.resume ? std::ios::app : std::ios::trunc);
+  std::ofstream csv = open_training_log(out / "log.csv", a.resume, trainer.step());
   trainer.set_log(&csv);
   trainer.set_progress(&std::cerr);
   trainer.run(cfg.optim.steps, ckpt);

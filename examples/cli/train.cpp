@@ -38,7 +38,6 @@
 #include "fcm/train/trainer.hpp"
 
 #include <algorithm>
-#include <charconv>
 #include <cmath>
 #include <fstream>
 #include <type_traits>
@@ -121,42 +120,6 @@ void write_statistics(const fs::path& out, const DS& ds) {
   fcm::save_npy((out / "Std.npy").string(), sf, {D});
 }
 
-// Resuming at `step`: the log's rows after it (steps the killed run took past its last checkpoint, and a row
-// cut short by the kill) are dropped, so the resumed run's rows follow on without duplicates.
-void trim_log(const fs::path& file, std::int64_t step) {
-  std::error_code ec;
-  if (!fs::is_regular_file(file, ec)) return;
-  const std::string text = fcm::read_file_bytes(file);
-  std::string kept;
-  size_t b = 0;
-  bool header = true;
-  while (b < text.size()) {
-    const size_t e = text.find('\n', b);
-    if (e == std::string::npos) break;  // an unterminated last row was being written when the run died
-    const std::string line = text.substr(b, e - b + 1);
-    b = e + 1;
-    if (header) {
-      kept += line;
-      header = false;
-      continue;
-    }
-    long long row_step = -1;
-    const auto r = std::from_chars(line.data(), line.data() + line.size(), row_step);
-    if (r.ec != std::errc() || *r.ptr != ',' || row_step > step) break;
-    kept += line;
-  }
-  if (kept.size() != text.size()) fcm::write_file_atomically(file, kept);
-}
-
-// stageN/log.csv, appended to when resuming.
-std::ofstream open_log(const fs::path& stage_dir, bool resume, std::int64_t step) {
-  if (resume) trim_log(stage_dir / "log.csv", step);
-  std::ofstream csv(stage_dir / "log.csv", resume ? std::ios::app : std::ios::trunc);
-  if (!csv) throw fcm::IoError((stage_dir / "log.csv").string() + ": cannot open for writing");
-  csv.seekp(0, std::ios::end);
-  return csv;
-}
-
 // The run's statistics for a HumanML3D root: the root's own Mean.npy / Std.npy, else those of the entries.
 template <class DS>
 void write_humanml3d_statistics(const fs::path& out, const fs::path& root, const DS& ds) {
@@ -192,7 +155,7 @@ void train_with(const tr::TrainConfig& cfg, const TrainArgs& a, const DS& ds) {
   tr::Trainer<R, DS> trainer(cfg, a.stage, model, batcher, loss);
   if (a.resume) trainer.load(stage_dir);
   fs::create_directories(stage_dir);
-  std::ofstream csv = open_log(stage_dir, a.resume, trainer.step());
+  std::ofstream csv = open_training_log(stage_dir / "log.csv", a.resume, trainer.step());
   trainer.set_log(&csv);
   trainer.set_progress(&std::cerr);
   trainer.run(stop_step(a, cfg.optim.steps), stage_dir);
@@ -243,7 +206,7 @@ void train_flow_with(const tr::TrainConfig& cfg, const TrainArgs& a, const tr::L
   if (a.resume) trainer.load(stage_dir);
   fs::create_directories(stage_dir);
   if (!a.resume) fcm::write_file_atomically(stage_dir / "config.json", tr::to_json(cfg).dump(2) + "\n");
-  std::ofstream csv = open_log(stage_dir, a.resume, trainer.step());
+  std::ofstream csv = open_training_log(stage_dir / "log.csv", a.resume, trainer.step());
   trainer.set_log(&csv);
   trainer.set_progress(&std::cerr);
   trainer.run(stop_step(a, cfg.flow.optim.steps), stage_dir);
