@@ -430,7 +430,7 @@ struct WithoutWorkspace {
 
 TEST_CASE("the allocation counter sees Eigen, standard containers and worker threads", "[flow][alloc]") {
   if (!fcm::test::allocation_counting_available()) {
-    WARN("SKIPPED: AddressSanitizer owns malloc in this build, so allocations are not counted");
+    WARN("SKIPPED: a sanitizer (ASan or TSan) owns malloc in this build, so allocations are not counted");
     return;
   }
   {
@@ -519,7 +519,7 @@ void check_flow_loop_allocates_nothing(const fcm::FlowTransformerConfig& cfg) {
 
 TEST_CASE("the flow and diffusion sampling loops allocate nothing after the first step with Orbit blocks", "[flow][alloc]") {
   if (!fcm::test::allocation_counting_available()) {
-    WARN("SKIPPED: AddressSanitizer owns malloc in this build, so allocations are not counted");
+    WARN("SKIPPED: a sanitizer (ASan or TSan) owns malloc in this build, so allocations are not counted");
     return;
   }
   check_flow_loop_allocates_nothing<fcm::OrbitBlock<float>>(kernel_config());
@@ -528,7 +528,7 @@ TEST_CASE("the flow and diffusion sampling loops allocate nothing after the firs
 
 TEST_CASE("the flow and diffusion sampling loops allocate nothing after the first step with Nova blocks", "[flow][alloc]") {
   if (!fcm::test::allocation_counting_available()) {
-    WARN("SKIPPED: AddressSanitizer owns malloc in this build, so allocations are not counted");
+    WARN("SKIPPED: a sanitizer (ASan or TSan) owns malloc in this build, so allocations are not counted");
     return;
   }
   check_flow_loop_allocates_nothing<fcm::NovaBlock<float>>(kernel_config());

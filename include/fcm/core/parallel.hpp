@@ -43,7 +43,8 @@ inline void cpu_relax() {
 }
 
 #if !defined(_OPENMP)
-// Persistent workers 1..k; the caller is thread 0. One run at a time (a mutex serialises callers).
+// Persistent workers 1..k; the caller is thread 0. One run at a time (a mutex serialises callers), and a run
+// returns only when every worker has seen it.
 class WorkerPool {
  public:
   using Job = void (*)(const void* closure, int thread);
@@ -65,12 +66,16 @@ class WorkerPool {
     std::lock_guard<std::mutex> lock(run_mutex_);
     while (static_cast<int>(workers_.size()) < threads - 1) {
       const int index = static_cast<int>(workers_.size()) + 1;
-      workers_.emplace_back([this, index] { work(index); });
+      // It starts at the current generation: the runs before it are not its to see.
+      workers_.emplace_back([this, index, seen = generation_.load(std::memory_order_relaxed)] { work(index, seen); });
     }
     job_ = job;
     closure_ = closure;
     active_ = threads - 1;
-    pending_.store(threads - 1, std::memory_order_relaxed);
+    // Every worker acknowledges every run, also one with no range in it: so none can still be reading this
+    // run's job_ / active_ when the next run writes them (ThreadSanitizer found that race: a worker left out
+    // of a smaller run, or one just started, could pick up the next run's parameters and miscount pending_).
+    pending_.store(static_cast<int>(workers_.size()), std::memory_order_relaxed);
     generation_.fetch_add(1, std::memory_order_release);
     generation_.notify_all();
     job(closure, 0);
@@ -89,8 +94,7 @@ class WorkerPool {
 
   WorkerPool() = default;
 
-  void work(int index) {
-    std::uint64_t seen = 0;
+  void work(int index, std::uint64_t seen) {
     for (;;) {
       std::uint64_t now = generation_.load(std::memory_order_acquire);
       for (int spin = 0; now == seen; ++spin) {
@@ -102,8 +106,7 @@ class WorkerPool {
       }
       seen = now;
       if (stop_.load(std::memory_order_relaxed)) return;
-      if (index > active_) continue;  // this run needs fewer threads
-      job_(closure_, index);
+      if (index <= active_) job_(closure_, index);  // a run may need fewer threads than the pool has
       if (pending_.fetch_sub(1, std::memory_order_acq_rel) == 1) pending_.notify_one();
     }
   }
