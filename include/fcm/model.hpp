@@ -353,10 +353,10 @@ class Model {
   // sample, the larger of the sampling phase (one flow block's working set for the guided and unguided rows,
   // and every block's text keys and values) and the decoding phase (the decoder's frame-rate buffers and the
   // results, features and joints in double); plus the flow network's step-memo allowance (its
-  // step_memo_limit()). Against the growth of the peak resident memory of models/flowcomotion-small
-  // (docs/reliability.md): +8% at 128 motions of 256 frames, more at small batches (the allowance), so it
-  // is meant for what it is used for: generate_batch refuses a batch whose estimate exceeds
-  // available_memory_bytes() (fcm/core/memory.hpp), before allocating any of it.
+  // step_memo_limit()). It errs high: for models/flowcomotion-small at 256 frames, 1.34 MB per sample
+  // against 1.01 MB of measured peak resident memory per sample (docs/reliability.md). generate_batch
+  // refuses a batch whose estimate exceeds available_memory_bytes() (fcm/core/memory.hpp), before
+  // allocating any of it.
   std::uint64_t generation_bytes(Index batch, Index frames) const {
     const auto u = [](Index v) { return static_cast<std::uint64_t>(std::max<Index>(v, 0)); };
     const std::uint64_t S = sizeof(Scalar), n = u((frames + kVaeDownsample - 1) / kVaeDownsample), T = u(frames);
