@@ -32,7 +32,7 @@ target_compile_definitions(fcm_tests PRIVATE
 catch_discover_tests(fcm_tests PROPERTIES SKIP_REGULAR_EXPRESSION "SKIPPED: " FAIL_REGULAR_EXPRESSION "No tests ran")
 
 # The fuzz targets' kept corpora (seeds and every crash reproducer found, tests/fuzz/corpus/<target>), replayed
-# through the same target functions libFuzzer runs, in this build's compiler and flags (tests/fuzz/README.md).
+# through the same target functions libFuzzer runs, in this build's compiler and flags (docs/reliability.md).
 include(${CMAKE_CURRENT_SOURCE_DIR}/fuzz/targets.cmake)
 add_executable(fcm_fuzz_replay fuzz/replay_main.cpp fuzz/targets.cpp)
 target_link_libraries(fcm_fuzz_replay PRIVATE fcm::fcm fcm_build_flags)
