@@ -1,10 +1,12 @@
 // The flow head at the paper's size (15 blocks, d 512, 8 heads, MLP 2048, 49 latent frames, 32 text tokens,
 // latent 256, text_dim 512): one velocity evaluation of the CFG batch (2 samples) and one full 40-step
 // guided sample through FlowMatching, for both blocks, at 1 and 2 threads; plus the per-operation profile of
-// one evaluation. Run (docs/benchmarks.md, "Flow head"):
+// one evaluation; every matrix kernel (Eigen's, AVX2, AVX-512, bf16) selectable by an argument. Run
+// (docs/benchmarks.md, "Flow head"):
 //   /tmp/fcm-bench-build/bench/fcm_bench_flow --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
 #include "bench_common.hpp"
 
+#include <fcm/core/cpu.hpp>
 #include <fcm/flow/flow_matching.hpp>
 #include <fcm/flow/solver.hpp>
 #include <fcm/flow/transformer.hpp>
@@ -55,6 +57,18 @@ void keep_freed_memory() {
 #endif
 }
 
+// The kernel argument of the benchmarks below: 0 the process's choice (gemm_kernel(): the CPU and FCM_ISA),
+// 1 Eigen's product, 2 AVX2, 3 AVX-512, 4 AVX-512 BF16 (core/cpu.hpp). Returns false (and says why) when
+// this CPU cannot run it.
+bool select_kernel(benchmark::State& state, int arg, fcm::GemmKernel& kernel) {
+  constexpr fcm::GemmKernel kKernels[] = {fcm::GemmKernel::eigen, fcm::GemmKernel::avx2, fcm::GemmKernel::avx512,
+                                          fcm::GemmKernel::avx512_bf16};
+  kernel = arg == 0 ? fcm::gemm_kernel() : kKernels[arg - 1];
+  if (fcm::kernel_supported(kernel)) return true;
+  state.SkipWithError((std::string("this CPU cannot run the ") + fcm::kernel_name(kernel) + " kernel").c_str());
+  return false;
+}
+
 // Multiply-adds x 2 of one evaluation at batch `batch` (n latent rows and L text tokens per sample); the
 // text side (prepare) is excluded, it runs once per sample.
 template <class Block>
@@ -94,8 +108,11 @@ struct Setup {
 // One evaluation of the guided batch: 2 samples (conditional, unconditional), as the sampler runs it.
 template <class Block>
 void BM_FlowVelocity(benchmark::State& state) {
+  fcm::GemmKernel kernel{};
+  if (!select_kernel(state, static_cast<int>(state.range(2)), kernel)) return;
   Setup<Block> s(static_cast<int>(state.range(0)), static_cast<int>(state.range(1)));
-  state.SetLabel(s.state_label);
+  s.model.set_sampling_kernel(kernel);
+  state.SetLabel(s.state_label + ", " + fcm::kernel_name(kernel));
   const Padding pad2 = Padding::full(2, kFrames), text_pad2 = Padding::full(2, kTokens);
   Matrix<float> text2 = Matrix<float>::Zero(2 * kTokens, 512);
   text2.topRows(kTokens) = s.text;
@@ -134,12 +151,16 @@ void BM_FlowPrepare(benchmark::State& state) {
 
 // The whole guided 40-step sample as a user gets it: FlowMatching<Solver>::sample with cfg_scale 2. Args:
 // threads, split, pinned (1: the weights are pinned, as fcm::Model does at load; 0: every sample packs its
-// own copy, as a network still being trained does).
+// own copy, as a network still being trained does), kernel (select_kernel).
 template <class Block, class Solver>
 void BM_FlowSample(benchmark::State& state) {
+  fcm::GemmKernel kernel{};
+  if (!select_kernel(state, static_cast<int>(state.range(3)), kernel)) return;
   Setup<Block> s(static_cast<int>(state.range(0)), static_cast<int>(state.range(1)));
+  s.model.set_sampling_kernel(kernel);
   if (state.range(2) != 0) s.model.pin_weights();
-  state.SetLabel(s.state_label + (state.range(2) != 0 ? ", pinned" : ", packing per sample"));
+  state.SetLabel(s.state_label + (state.range(2) != 0 ? ", pinned, " : ", packing per sample, ") +
+                 fcm::kernel_name(kernel));
   fcm::FlowMatchingConfig fc;
   fc.steps = kSteps;
   fc.cfg_scale = 2.0;
@@ -252,14 +273,15 @@ BENCHMARK(BM_FlowBlockOp)->ArgsProduct({benchmark::CreateDenseRange(0, kNumOps -
 using Orbit = fcm::OrbitBlock<float>;
 using Nova = fcm::NovaBlock<float>;
 
-// Args: threads, split (0 auto = by samples here, 2 by columns).
-BENCHMARK_TEMPLATE(BM_FlowVelocity, Orbit)->Args({1, 0})->Args({2, 0})->Args({2, 2})->Unit(benchmark::kMillisecond)->UseRealTime();
-BENCHMARK_TEMPLATE(BM_FlowVelocity, Nova)->Args({1, 0})->Args({2, 0})->Args({2, 2})->Unit(benchmark::kMillisecond)->UseRealTime();
+// Args: threads, split (0 auto = by samples here, 2 by columns), kernel (select_kernel: 0 the default, 1-4).
+BENCHMARK_TEMPLATE(BM_FlowVelocity, Orbit)->ArgsProduct({{1, 2}, {0}, {0, 1, 2, 3, 4}})->Args({2, 2, 0})->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK_TEMPLATE(BM_FlowVelocity, Nova)->ArgsProduct({{1, 2}, {0}, {0, 1, 2, 3, 4}})->Args({2, 2, 0})->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK_TEMPLATE(BM_FlowPrepare, Orbit)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK_TEMPLATE(BM_FlowPrepare, Nova)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->UseRealTime();
-BENCHMARK_TEMPLATE(BM_FlowSample, Orbit, fcm::Euler<float>)->Args({1, 0, 1})->Args({2, 0, 1})->Args({2, 2, 1})->Args({1, 0, 0})->Args({2, 0, 0})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
-BENCHMARK_TEMPLATE(BM_FlowSample, Nova, fcm::Euler<float>)->Args({1, 0, 1})->Args({2, 0, 1})->Args({2, 2, 1})->Args({1, 0, 0})->Args({2, 0, 0})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
-BENCHMARK_TEMPLATE(BM_FlowSample, Orbit, fcm::Heun<float>)->Args({1, 0, 1})->Args({2, 0, 1})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
-BENCHMARK_TEMPLATE(BM_FlowSample, Nova, fcm::Heun<float>)->Args({1, 0, 1})->Args({2, 0, 1})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
+// Args: threads, split, pinned, kernel.
+BENCHMARK_TEMPLATE(BM_FlowSample, Orbit, fcm::Euler<float>)->ArgsProduct({{1, 2}, {0}, {1}, {0, 1, 2, 3, 4}})->Args({2, 2, 1, 0})->Args({1, 0, 0, 0})->Args({2, 0, 0, 0})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
+BENCHMARK_TEMPLATE(BM_FlowSample, Nova, fcm::Euler<float>)->ArgsProduct({{1, 2}, {0}, {1}, {0, 1, 2, 3, 4}})->Args({2, 2, 1, 0})->Args({1, 0, 0, 0})->Args({2, 0, 0, 0})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
+BENCHMARK_TEMPLATE(BM_FlowSample, Orbit, fcm::Heun<float>)->Args({1, 0, 1, 0})->Args({2, 0, 1, 0})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
+BENCHMARK_TEMPLATE(BM_FlowSample, Nova, fcm::Heun<float>)->Args({1, 0, 1, 0})->Args({2, 0, 1, 0})->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(1);
 
 }  // namespace

@@ -5,6 +5,8 @@
 
 #include <fcm/nn.hpp>
 
+#include <string>
+
 using fcm::Index;
 using fcm::Matrix;
 using fcm::bench::random_input;
@@ -29,6 +31,34 @@ void BM_Gemm_xWt(benchmark::State& state) {
 }
 BENCHMARK(BM_Gemm_xWt)->Args({49, kWidth, kWidth})->Args({196, kWidth, kWidth})->Args({49, kWidth, kHidden})
     ->Args({196, kWidth, kHidden})->Args({196, kHidden, kWidth});
+
+// The packed kernels of the sampling path (core/packed_gemm.hpp) at the flow head's shapes (the CFG batch:
+// 98 rows), through Linear::forward_columns as the head calls them. Args: rows, in, out, kernel (0 Eigen's
+// product through the same call, 1 AVX2, 2 AVX-512, 3 AVX-512 BF16).
+void BM_PackedGemm(benchmark::State& state) {
+  const Index rows = state.range(0), in = state.range(1), out = state.range(2);
+  constexpr fcm::GemmKernel kKernels[] = {fcm::GemmKernel::eigen, fcm::GemmKernel::avx2, fcm::GemmKernel::avx512,
+                                          fcm::GemmKernel::avx512_bf16};
+  const fcm::GemmKernel kernel = kKernels[state.range(3)];
+  if (!fcm::kernel_supported(kernel)) {
+    state.SkipWithError((std::string("this CPU cannot run the ") + fcm::kernel_name(kernel) + " kernel").c_str());
+    return;
+  }
+  fcm::Linear<float> lin(in, out);
+  fcm::initialize<float>(lin, 1);
+  const auto packed = lin.pack(kernel);
+  const Matrix<float> x = random_input(rows, in);
+  Matrix<float> y(rows, out);
+  for (auto _ : state) {
+    lin.forward_columns(x, packed, y, 0, out);
+    benchmark::DoNotOptimize(y.data());
+    benchmark::ClobberMemory();
+  }
+  state.SetLabel(fcm::kernel_name(kernel));
+  set_flops(state, 2.0 * rows * in * out);
+}
+BENCHMARK(BM_PackedGemm)->ArgsProduct({{98}, {kWidth}, {kWidth, kHidden}, {0, 1, 2, 3}})
+    ->ArgsProduct({{98}, {kHidden}, {kWidth}, {0, 1, 2, 3}});
 
 void BM_LinearForward(benchmark::State& state) {
   const Index rows = state.range(0), in = state.range(1), out = state.range(2);

@@ -3,7 +3,7 @@ full 40-step classifier-free-guided Euler sample, at 1 and 2 threads, for the Or
 the paper's size (15 blocks, d 512, 8 heads, MLP 2048, 49 latent frames, 32 text tokens, latent 256).
 
     /usr/bin/python3 bench/compare_flow_torch.py /tmp/fcm-bench-build/bench/fcm_bench_flow \\
-        [--rounds 3] [--repetitions 3] [--sample-repetitions 1] [--blocks orbit,nova]
+        [--rounds 3] [--repetitions 3] [--sample-repetitions 1] [--blocks orbit,nova] [--precision fp32,bf16]
 
 Each round times fcm (1 and 2 threads) and then torch (1 and 2 threads); the rounds alternate the two so
 that a change of the machine's load hits both. The table gives medians over rounds, and the ratio column is
@@ -14,7 +14,11 @@ port, but it writes fixtures when imported). It runs the way a torch sampler wou
 inference_mode, the text memory and every block's cross-attention K/V computed once per sample, the batch
 [conditional; unconditional] evaluated as one batch of 2, v = v_u + s (v_c - v_u). fcm's figures come from
 fcm_bench_flow (Google Benchmark), run here with OMP_NUM_THREADS matching its thread argument; its samples are
-the pinned-weight ones (BM_FlowSample's third argument 1), which is what fcm::Model runs."""
+the pinned-weight ones (BM_FlowSample's third argument 1), which is what fcm::Model runs, with the kernel
+this process chooses (the last argument 0) for fp32 and the AVX-512 BF16 kernel (4) for bf16.
+
+--precision bf16 compares fcm's bf16 sampling (bf16 weights and activations, float sums) with torch's: the
+network converted with .to(torch.bfloat16), inputs in bf16 (oneDNN's AVX-512 BF16 products on this CPU)."""
 import argparse
 import json
 import math
@@ -136,9 +140,9 @@ class FlowNet(torch.nn.Module):
 
     def sample(self, text):  # text [1, L, E] -> z(1) [1, n, latent]
         cond = self.prepare(torch.cat([text, torch.zeros_like(text)]))
-        z = torch.randn(1, FRAMES, LATENT)
+        z = torch.randn(1, FRAMES, LATENT, dtype=text.dtype)
         for i in range(STEPS):
-            t = torch.full((2, 1), i / STEPS)
+            t = torch.full((2, 1), i / STEPS, dtype=text.dtype)
             v = self.velocity(torch.cat([z, z]), t, cond)
             z = z + (1.0 / STEPS) * (v[1:] + CFG * (v[:1] - v[1:]))
         return z
@@ -151,36 +155,42 @@ def randomize(net):
             p.copy_(0.05 * torch.randn(p.shape, generator=g))
 
 
-def torch_times(block, threads, reps, sample_reps):
+def torch_times(block, threads, reps, sample_reps, precision):
     """(velocity, sample) median seconds, measured in a child process whose OpenBLAS and OpenMP pools have
     `threads` threads: torch.set_num_threads alone leaves Debian's pthreads OpenBLAS at one thread per core."""
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads))
-    res = subprocess.run([sys.executable, __file__, "--torch-worker", block, str(threads), str(reps), str(sample_reps)],
+    res = subprocess.run([sys.executable, __file__, "--torch-worker", block, str(threads), str(reps), str(sample_reps),
+                          precision],
                          env=env, check=True, capture_output=True, text=True)
     return tuple(json.loads(res.stdout))
 
 
-def torch_worker(block, threads, reps, sample_reps):
+def torch_worker(block, threads, reps, sample_reps, precision):
     torch.set_num_threads(threads)
     torch.manual_seed(0)
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
     net = FlowNet(Orbit if block == "orbit" else Nova)
     randomize(net)
     net.eval()
-    text = torch.randn(1, TOKENS, TEXT_DIM)
+    net.to(dtype)
+    text = torch.randn(1, TOKENS, TEXT_DIM, dtype=dtype)
     with torch.inference_mode():
         cond = net.prepare(torch.cat([text, torch.zeros_like(text)]))
-        z2, t2 = torch.randn(2, FRAMES, LATENT), torch.full((2, 1), 0.5)
+        z2, t2 = torch.randn(2, FRAMES, LATENT, dtype=dtype), torch.full((2, 1), 0.5, dtype=dtype)
         vel = timeit(lambda: net.velocity(z2, t2, cond), min_time=0.5, repetitions=reps)
         smp = timeit(lambda: net.sample(text), min_time=0.0, repetitions=sample_reps)
     return vel, smp
 
 
-def fcm_times(binary, threads, reps, sample_reps):
+def fcm_times(binary, threads, reps, sample_reps, precision):
     """{(block, 'velocity'|'euler'|'heun'): median seconds} from fcm_bench_flow at `threads`."""
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
     out = {}
-    # Samples with pinned weights, what fcm::Model runs (bench_flow.cpp's third argument).
-    for pattern, r in ((f"BM_FlowVelocity<.*>/{threads}/0/", reps), (f"BM_FlowSample<.*>/{threads}/0/1/", sample_reps)):
+    # Samples with pinned weights, what fcm::Model runs (bench_flow.cpp's third argument); the last argument
+    # is the kernel: 0 this process's fp32 choice, 4 the AVX-512 BF16 kernel.
+    kernel = 4 if precision == "bf16" else 0
+    for pattern, r in ((f"BM_FlowVelocity<.*>/{threads}/0/{kernel}/", reps),
+                       (f"BM_FlowSample<.*>/{threads}/0/1/{kernel}/", sample_reps)):
         res = subprocess.run([binary, f"--benchmark_filter={pattern}", "--benchmark_format=json",
                               f"--benchmark_repetitions={r}",
                               f"--benchmark_report_aggregates_only={'true' if r > 1 else 'false'}"],
@@ -199,8 +209,8 @@ def fcm_times(binary, threads, reps, sample_reps):
 
 
 def main():
-    if len(sys.argv) == 6 and sys.argv[1] == "--torch-worker":
-        print(json.dumps(torch_worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))))
+    if len(sys.argv) == 7 and sys.argv[1] == "--torch-worker":
+        print(json.dumps(torch_worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), sys.argv[6])))
         return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("binary")
@@ -208,43 +218,59 @@ def main():
     ap.add_argument("--repetitions", type=int, default=3, help="velocity repetitions per round")
     ap.add_argument("--sample-repetitions", type=int, default=1, help="sample repetitions per round")
     ap.add_argument("--blocks", default="orbit,nova")
+    ap.add_argument("--precision", default="fp32", help="fp32, bf16 or fp32,bf16: a table for each")
+    ap.add_argument("--json", help="also write every round's raw times (seconds) to this file")
     args = ap.parse_args()
     blocks = args.blocks.split(",")
+    precisions = args.precision.split(",")
+    if any(p not in ("fp32", "bf16") for p in precisions):
+        ap.error(f"--precision {args.precision}: each must be fp32 or bf16")
     print(f"torch {torch.__version__}, OPENBLAS_CORETYPE={os.environ.get('OPENBLAS_CORETYPE', '(unset)')}, "
           f"load {os.getloadavg()[0]:.2f}", flush=True)
-    rounds = []
+    rounds = {p: [] for p in precisions}
     for r in range(args.rounds):
-        fcm = {th: fcm_times(args.binary, th, args.repetitions, args.sample_repetitions) for th in (1, 2)}
-        tor = {(b, th): torch_times(b, th, args.repetitions, args.sample_repetitions) for b in blocks for th in (1, 2)}
-        rounds.append((fcm, tor))
+        for p in precisions:
+            fcm = {th: fcm_times(args.binary, th, args.repetitions, args.sample_repetitions, p) for th in (1, 2)}
+            tor = {(b, th): torch_times(b, th, args.repetitions, args.sample_repetitions, p)
+                   for b in blocks for th in (1, 2)}
+            rounds[p].append((fcm, tor))
         print(f"round {r + 1}/{args.rounds} done, load {os.getloadavg()[0]:.2f}", flush=True)
-    print(f"load after {os.getloadavg()[0]:.2f}\n")
+    print(f"load after {os.getloadavg()[0]:.2f}")
 
     def med(values):
         return statistics.median(values)
 
-    print("| what | fcm 1T | fcm 2T | torch 1T | torch 2T | best torch / best fcm |")
-    print("|---|---:|---:|---:|---:|---:|")
-    for b in blocks:
-        for kind, label, k in (("velocity", "one velocity eval (batch 2)", 0), ("euler", "40-step CFG Euler sample", 1)):
-            f1 = med([fcm[1][(b, kind)] for fcm, _ in rounds])
-            f2 = med([fcm[2][(b, kind)] for fcm, _ in rounds])
-            t1 = med([tor[(b, 1)][k] for _, tor in rounds])
-            t2 = med([tor[(b, 2)][k] for _, tor in rounds])
-            ratio = med([min(tor[(b, 1)][k], tor[(b, 2)][k]) / min(fcm[1][(b, kind)], fcm[2][(b, kind)])
-                         for fcm, tor in rounds])
-            unit, mul = ("ms", 1e3) if kind == "velocity" else ("s", 1.0)
-            print(f"| {b} {label} | {f1 * mul:.3g} {unit} | {f2 * mul:.3g} {unit} | {t1 * mul:.3g} {unit} | "
-                  f"{t2 * mul:.3g} {unit} | {ratio:.2f} |")
-        for th in (1, 2):
-            if (b, "heun") in rounds[0][0][th]:
-                print(f"| {b} 40-step CFG Heun sample (fcm only), {th}T | "
-                      f"{med([fcm[th][(b, 'heun')] for fcm, _ in rounds]):.3g} s | | | | |")
-    print("\nper round, 40-step CFG Euler sample, best fcm / best torch (s):")
-    for n, (fcm, tor) in enumerate(rounds):
-        cells = [f"{b} {min(fcm[1][(b, 'euler')], fcm[2][(b, 'euler')]):.3g} / "
-                 f"{min(tor[(b, 1)][1], tor[(b, 2)][1]):.3g}" for b in blocks]
-        print(f"  round {n + 1}: " + ", ".join(cells))
+    for p in precisions:
+        print(f"\n{p}:\n")
+        print("| what | fcm 1T | fcm 2T | torch 1T | torch 2T | best torch / best fcm |")
+        print("|---|---:|---:|---:|---:|---:|")
+        for b in blocks:
+            for kind, label, k in (("velocity", "one velocity eval (batch 2)", 0), ("euler", "40-step CFG Euler sample", 1)):
+                f1 = med([fcm[1][(b, kind)] for fcm, _ in rounds[p]])
+                f2 = med([fcm[2][(b, kind)] for fcm, _ in rounds[p]])
+                t1 = med([tor[(b, 1)][k] for _, tor in rounds[p]])
+                t2 = med([tor[(b, 2)][k] for _, tor in rounds[p]])
+                ratio = med([min(tor[(b, 1)][k], tor[(b, 2)][k]) / min(fcm[1][(b, kind)], fcm[2][(b, kind)])
+                             for fcm, tor in rounds[p]])
+                unit, mul = ("ms", 1e3) if kind == "velocity" else ("s", 1.0)
+                print(f"| {b} {label} | {f1 * mul:.3g} {unit} | {f2 * mul:.3g} {unit} | {t1 * mul:.3g} {unit} | "
+                      f"{t2 * mul:.3g} {unit} | {ratio:.2f} |")
+            for th in (1, 2):
+                if (b, "heun") in rounds[p][0][0][th]:
+                    print(f"| {b} 40-step CFG Heun sample (fcm only), {th}T | "
+                          f"{med([fcm[th][(b, 'heun')] for fcm, _ in rounds[p]]):.3g} s | | | | |")
+        print(f"\nper round, {p} 40-step CFG Euler sample, best fcm / best torch (s):")
+        for n, (fcm, tor) in enumerate(rounds[p]):
+            cells = [f"{b} {min(fcm[1][(b, 'euler')], fcm[2][(b, 'euler')]):.3g} / "
+                     f"{min(tor[(b, 1)][1], tor[(b, 2)][1]):.3g}" for b in blocks]
+            print(f"  round {n + 1}: " + ", ".join(cells))
+    if args.json:
+        raw = {p: [{"fcm": {f"{th}T {b} {kind}": v for th, d in fcm.items() for (b, kind), v in d.items()},
+                    "torch": {f"{th}T {b} {kind}": v[i] for (b, th), v in tor.items()
+                              for i, kind in enumerate(("velocity", "euler"))}}
+                   for fcm, tor in rounds[p]] for p in precisions}
+        with open(args.json, "w") as f:
+            json.dump({"command": " ".join(sys.argv), "torch": torch.__version__, "seconds": raw}, f, indent=1)
     return 0
 
 

@@ -71,6 +71,10 @@ if(FCM_BUILD_TESTS)
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/reliability_test.py
       --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
   set_tests_properties(cli_reliability PROPERTIES TIMEOUT 600)
+  # Every matrix kernel this CPU runs (FCM_ISA, --precision bf16) through generate with the bundled model.
+  add_test(NAME cli_kernels
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/kernels_test.py --binary $<TARGET_FILE:flowcomotion>)
+  set_tests_properties(cli_kernels PROPERTIES TIMEOUT 300)
   # A coupling and a solver of one's own: gradient-checked, trained (stages 1 and 3) and sampled through Model.
   add_test(NAME example_custom_component
     COMMAND custom_component --data ${FCM_DATA_DIR} --out ${CMAKE_CURRENT_BINARY_DIR}/custom-component-run --steps 30)

@@ -1,11 +1,16 @@
 // The flow head's sampling fast path against the reference path: FlowTransformer::velocity (workspace,
 // column-split threads, precomputed step times) must equal forward() in evaluation mode; the sampler through
 // FlowMatching must equal one driven by forward(); ForkJoin must cover every index once and rethrow; the
-// sampling loops with the real network must not allocate after their first step.
+// sampling loops with the real network must not allocate after their first step; every packed GEMM kernel
+// the CPU runs (fp32 AVX2 / AVX-512, bf16) must equal Eigen's product within its accuracy, and the kernels'
+// exp, GELU and attention head the reference.
 #include "support/allocation_counter.hpp"
 
+#include <fcm/core/cpu.hpp>
 #include <fcm/core/gemm.hpp>
+#include <fcm/core/packed_gemm.hpp>
 #include <fcm/core/parallel.hpp>
+#include <fcm/core/vector_kernels.hpp>
 #include <fcm/flow/diffusion.hpp>
 #include <fcm/flow/flow_matching.hpp>
 #include <fcm/flow/solver.hpp>
@@ -147,24 +152,207 @@ TEST_CASE("workspace velocity equals forward in evaluation mode, Nova, any threa
   check_velocity_equals_forward<fcm::NovaBlock<float>>(kernel_config(), 2e-5);
 }
 
-TEST_CASE("the packed GEMM kernel equals Eigen's product at every row count and column run", "[flow][perf]") {
-  for (Index in : {Index(40), Index(1024)}) {
-    fcm::Linear<float> lin(in, 96);
-    randomize<float>(lin, 20);
-    const auto packed = lin.pack();
-#if defined(__AVX512F__)
-    REQUIRE_FALSE(packed.empty());  // this build has the kernel: it must be what runs below
-#endif
-    for (Index rows : {Index(1), Index(6), Index(14), Index(15), Index(23), Index(98)}) {
-      const Matrix<float> x = random<float>(rows, in, 21);
-      const Matrix<float> ref = lin.forward(x);
-      Matrix<float> y = Matrix<float>::Constant(rows, 96, 7.0f);
-      lin.forward_columns(x, packed, y, 0, 32);
-      lin.forward_columns(x, packed, y, 32, 64);
-      INFO("in " << in << ", rows " << rows);
-      CHECK(max_abs_diff(y, ref) <= 1e-5 * max_abs(ref));
+// The kernels this CPU runs (core/cpu.hpp); each test below runs every one of them, whatever FCM_ISA says.
+std::vector<fcm::GemmKernel> packed_kernels_here() {
+  std::vector<fcm::GemmKernel> out;
+  for (auto k : {fcm::GemmKernel::avx2, fcm::GemmKernel::avx512, fcm::GemmKernel::avx512_bf16})
+    if (fcm::kernel_supported(k)) out.push_back(k);
+  return out;
+}
+
+TEST_CASE("every packed fp32 kernel equals Eigen's product at every row count, depth and column run", "[flow][perf][kernel]") {
+  // in 40 and 41: one k-block (odd and even); 1024 and 1025: rows 4 KiB apart (the copy), k-blocks of 256
+  // with a short odd last one. Rows: every tile height of both kernels and their remainders.
+  for (const auto kernel : packed_kernels_here()) {
+    if (kernel == fcm::GemmKernel::avx512_bf16) continue;
+    for (Index in : {Index(40), Index(41), Index(1024), Index(1025)}) {
+      fcm::Linear<float> lin(in, 96);
+      randomize<float>(lin, 20);
+      const auto packed = lin.pack(kernel);
+      REQUIRE(packed.kernel == kernel);  // packed for this kernel: it is what runs below
+      for (Index rows : {Index(1), Index(3), Index(6), Index(14), Index(15), Index(23), Index(98)}) {
+        const Matrix<float> x = random<float>(rows, in, 21);
+        const Matrix<float> ref = lin.forward(x);
+        Matrix<float> y = Matrix<float>::Constant(rows, 96, 7.0f);
+        lin.forward_columns(x, packed, y, 0, 32);
+        lin.forward_columns(x, packed, y, 32, 64);
+        INFO(fcm::kernel_name(kernel) << ", in " << in << ", rows " << rows);
+        CHECK(max_abs_diff(y, ref) <= 1e-5 * max_abs(ref));
+      }
     }
   }
+}
+
+TEST_CASE("the bf16 kernel sums bf16-rounded weights and activations exactly up to float accumulation", "[flow][perf][kernel]") {
+  if (!fcm::kernel_supported(fcm::GemmKernel::avx512_bf16)) {
+    WARN("SKIPPED: this CPU has no AVX-512 BF16");
+    return;
+  }
+  using fcm::detail::from_bf16;
+  using fcm::detail::to_bf16;
+  for (Index in : {Index(40), Index(41), Index(1024), Index(1025)}) {
+    fcm::Linear<float> lin(in, 64);
+    randomize<float>(lin, 22);
+    const auto packed = lin.pack(fcm::GemmKernel::avx512_bf16);
+    REQUIRE(packed.kernel == fcm::GemmKernel::avx512_bf16);
+    REQUIRE(packed.bytes() == static_cast<std::size_t>(64 * ((in + 1) / 2) * 2 * 2));  // half of fp32's
+    for (Index rows : {Index(1), Index(2), Index(7), Index(15), Index(98)}) {
+      const Matrix<float> x = random<float>(rows, in, 23);
+      Matrix<float> y = Matrix<float>::Constant(rows, 64, 7.0f);
+      lin.forward_columns(x, packed, y, 0, 32);
+      lin.forward_columns(x, packed, y, 32, 32);
+      // The exact sum of the rounded operands (each product is exact in double), and the bound of float
+      // accumulation over in terms: in * eps * sum |x||w|, twice for the order of VDPBF16PS's pair sums.
+      double worst_exact = 0, worst_fp32 = 0, bound_exact = 0, bound_fp32 = 0;
+      const Matrix<float> fp32 = lin.forward(x);
+      for (Index r = 0; r < rows; ++r)
+        for (Index c = 0; c < 64; ++c) {
+          double exact = lin.bias().value(0, c), magnitude = std::abs(exact);
+          for (Index k = 0; k < in; ++k) {
+            const double term = double(from_bf16(to_bf16(x(r, k)))) * double(from_bf16(to_bf16(lin.weight().value(c, k))));
+            exact += term;
+            magnitude += std::abs(term);
+          }
+          worst_exact = std::max(worst_exact, std::abs(exact - y(r, c)));
+          bound_exact = std::max(bound_exact, 2.0 * double(in) * double(std::numeric_limits<float>::epsilon()) * magnitude);
+          worst_fp32 = std::max(worst_fp32, std::abs(double(fp32(r, c)) - y(r, c)));
+          bound_fp32 = std::max(bound_fp32, 2.0 * std::ldexp(1.0, -8) * magnitude);  // 2 roundings of 2^-9 each
+        }
+      INFO("in " << in << ", rows " << rows);
+      CHECK(worst_exact <= bound_exact);
+      CHECK(worst_fp32 <= bound_fp32);
+      CHECK(worst_fp32 > 0.0);  // it really computed in bf16
+    }
+  }
+}
+
+TEST_CASE("the kernels' exp, GELU and attention head equal the reference within float rounding", "[flow][perf][kernel]") {
+  for (const auto kernel : packed_kernels_here()) {
+    INFO(fcm::kernel_name(kernel));
+    // exp over the whole float range it is used on, against double: Cephes' bound is 2 ulp.
+    std::vector<float> in, out;
+    for (float x = -87.0f; x < 88.0f; x += 0.00731f) in.push_back(x);
+    in.push_back(0.0f);
+    out.resize(in.size());
+    REQUIRE(fcm::detail::exp_kernel(kernel, in.data(), out.data(), static_cast<Index>(in.size())));
+    double worst = 0;
+    for (size_t i = 0; i < in.size(); ++i) {
+      const double ref = std::exp(double(in[i]));
+      worst = std::max(worst, std::abs(double(out[i]) - ref) / ref);
+    }
+    CHECK(worst <= 2.0 * double(std::numeric_limits<float>::epsilon()));
+    CHECK(out.back() == 1.0f);
+    // tanh GELU on a block of a wider matrix (stride != cols, a tail that is not a whole vector), beside
+    // Gelu's Eigen expression; the columns outside the block stay as they were.
+    const fcm::Gelu<float> gelu;
+    const Matrix<float> x = 3.0f * random<float>(7, 45, 30);
+    Matrix<float> ref = x, got = x;
+    gelu.forward_inplace(ref.middleCols(3, 37));
+    REQUIRE(fcm::detail::gelu_tanh_rows(kernel, got.data() + 3, 7, 37, got.cols()));
+    CHECK(max_abs_diff(got, ref) <= 4e-7 * max_abs(ref));
+    CHECK(got.leftCols(3) == x.leftCols(3));
+    CHECK(got.rightCols(5) == x.rightCols(5));
+    // One attention head against MultiHeadAttention::attend_head: head widths 48 and 64, key counts below,
+    // at and past a vector width, the second head of a wider row, rows offset in q, k, v and o.
+    for (Index hd : {Index(48), Index(64)})
+      for (Index lk : {Index(1), Index(7), Index(16), Index(17), Index(49), Index(70)}) {
+        fcm::AttentionConfig ac;
+        ac.dim = 2 * hd;
+        ac.heads = 2;
+        ac.qk_norm = false;
+        const fcm::MultiHeadAttention<float> attn(ac);
+        const Index lq = 13;
+        const Matrix<float> q = random<float>(lq + 3, 2 * hd, 31), k = random<float>(lk + 2, 2 * hd, 32),
+                            v = random<float>(lk + 2, 2 * hd, 33);
+        Matrix<float> o_ref = Matrix<float>::Constant(lq + 3, 2 * hd, 5.0f), o = o_ref, scores;
+        Eigen::Matrix<float, Eigen::Dynamic, 1> red;
+        attn.attend_head(q, k, v, 2, lq, 1, lk, 1, o_ref, scores, red);
+        REQUIRE(fcm::detail::attend_head_kernel(kernel, q.data(), q.cols(), 2, lq, k.data(), k.cols(), v.data(),
+                                                v.cols(), 1, lk, hd, hd, 1.0f / std::sqrt(float(hd)), o.data(), o.cols()));
+        INFO("head width " << hd << ", keys " << lk);
+        CHECK(max_abs_diff(o, o_ref) <= 2e-6 * max_abs(Matrix<float>(o_ref.middleRows(2, lq))));
+        CHECK(o.leftCols(hd) == o_ref.leftCols(hd));  // the other head's columns untouched
+      }
+  }
+  // What does not fit goes to the caller's path.
+  CHECK_FALSE(fcm::detail::attention_kernel_fits(fcm::GemmKernel::avx512, 40));
+  CHECK_FALSE(fcm::detail::attention_kernel_fits(fcm::GemmKernel::eigen, 64));
+  float one = 1.0f;
+  CHECK_FALSE(fcm::detail::gelu_tanh_rows(fcm::GemmKernel::eigen, &one, 1, 1, 1));
+}
+
+TEST_CASE("kernel choice follows the CPU and the FCM_ISA cap, and refuses what cannot run", "[flow][perf][kernel]") {
+  using fcm::GemmKernel;
+  using fcm::IsaCap;
+  using fcm::Precision;
+  const fcm::CpuFeatures all{true, true, true}, avx2_only{true, false, false}, none{};
+  CHECK(fcm::choose_gemm_kernel(Precision::fp32, all, IsaCap::avx512) == GemmKernel::avx512);
+  CHECK(fcm::choose_gemm_kernel(Precision::fp32, all, IsaCap::avx2) == GemmKernel::avx2);
+  CHECK(fcm::choose_gemm_kernel(Precision::fp32, all, IsaCap::scalar) == GemmKernel::eigen);
+  CHECK(fcm::choose_gemm_kernel(Precision::fp32, avx2_only, IsaCap::avx512) == GemmKernel::avx2);
+  CHECK(fcm::choose_gemm_kernel(Precision::fp32, none, IsaCap::avx512) == GemmKernel::eigen);
+  CHECK(fcm::choose_gemm_kernel(Precision::bf16, all, IsaCap::avx512) == GemmKernel::avx512_bf16);
+  CHECK_THROWS_WITH(fcm::choose_gemm_kernel(Precision::bf16, avx2_only, IsaCap::avx512),
+                    Catch::Contains("AVX-512 BF16") && Catch::Contains("use fp32"));
+  CHECK_THROWS_WITH(fcm::choose_gemm_kernel(Precision::bf16, all, IsaCap::avx2), Catch::Contains("FCM_ISA caps"));
+  CHECK(fcm::parse_isa_cap(nullptr) == IsaCap::avx512);
+  CHECK(fcm::parse_isa_cap("") == IsaCap::avx512);
+  CHECK(fcm::parse_isa_cap("avx2") == IsaCap::avx2);
+  CHECK(fcm::parse_isa_cap("scalar") == IsaCap::scalar);
+  CHECK_THROWS_AS(fcm::parse_isa_cap("sse9"), fcm::ConfigError);
+  CHECK_THROWS_WITH(fcm::parse_isa_cap("sse9"), Catch::Contains("FCM_ISA") && Catch::Contains("'sse9'"));
+  CHECK_THROWS_WITH(fcm::parse_precision("fp16", "--precision"), Catch::Contains("--precision") && Catch::Contains("'fp16'"));
+  // Eigen packs nothing; a double weight is never packed.
+  fcm::Linear<float> lin(8, 32);
+  CHECK(lin.pack(GemmKernel::eigen).empty());
+  fcm::Linear<double> dlin(8, 32);
+  for (const auto k : packed_kernels_here()) CHECK(dlin.pack(k).empty());
+  // A network refuses bf16 when it is double, or a kernel the CPU lacks.
+  fcm::FlowTransformer<fcm::OrbitBlock<double>> dnet(config());
+  CHECK_THROWS_AS(dnet.set_precision(Precision::bf16), fcm::ConfigError);
+  CHECK(dnet.sampling_kernel() == GemmKernel::eigen);
+  for (const auto k : {GemmKernel::avx2, GemmKernel::avx512, GemmKernel::avx512_bf16})
+    if (!fcm::kernel_supported(k)) CHECK_THROWS_AS(lin.pack(k), fcm::ConfigError);
+}
+
+TEST_CASE("velocity through every kernel and precision equals forward within its accuracy", "[flow][perf][kernel]") {
+  using Net = fcm::FlowTransformer<fcm::OrbitBlock<float>>;
+  Net net(kernel_config());
+  randomize<float>(net, 70);
+  const Matrix<float> z = random<float>(kPad.rows(), 32, 71), text = random<float>(kTextPad.rows(), 12, 72);
+  const Matrix<float> t = Matrix<float>::Constant(3, 1, 0.4f);
+  const Matrix<float> ref = net.forward(z, kPad, t, text, kTextPad);
+  std::vector<fcm::GemmKernel> kernels = packed_kernels_here();
+  kernels.push_back(fcm::GemmKernel::eigen);
+  for (const auto kernel : kernels)
+    for (bool pinned : {false, true}) {
+      net.set_sampling_kernel(kernel);
+      if (pinned) net.pin_weights();
+      auto cond = net.prepare(text, kTextPad);
+      const std::vector<float> times = {0.4f};
+      net.prepare_times(cond, times);
+      REQUIRE(cond.packed->kernel == kernel);
+      for (const auto& w : cond.packed->blocks) CHECK(w.fc1.kernel == kernel);
+      for (int threads : {1, 2}) {
+        net.set_threads(threads);
+        Matrix<float> out;
+        net.velocity(z, kPad, t, cond, out);
+        INFO(fcm::kernel_name(kernel) << (pinned ? ", pinned" : "") << ", threads " << threads);
+        // bf16: ~2^-8 per rounding through 2 blocks of ~7 products (measured ~1e-2 of max |v| here).
+        const double tol = kernel == fcm::GemmKernel::avx512_bf16 ? 5e-2 : 1e-4;
+        CHECK(max_abs_diff(out, ref) <= tol * max_abs(ref));
+        if (kernel == fcm::GemmKernel::avx512_bf16) CHECK(max_abs_diff(out, ref) > 1e-6 * max_abs(ref));
+      }
+      net.unpin_weights();
+    }
+  if (fcm::kernel_supported(fcm::GemmKernel::avx512_bf16)) {
+    net.set_precision(fcm::Precision::bf16);
+    CHECK(net.precision() == fcm::Precision::bf16);
+    CHECK(net.sampling_kernel() == fcm::GemmKernel::avx512_bf16);
+  }
+  net.set_precision(fcm::Precision::fp32);
+  CHECK(net.precision() == fcm::Precision::fp32);
+  CHECK(net.sampling_kernel() == fcm::gemm_kernel());
 }
 
 template <int AOrder, int BOrder, class T>
@@ -468,11 +656,12 @@ TEST_CASE("the allocation counter sees Eigen, standard containers and worker thr
 }
 
 template <class Block>
-void check_flow_loop_allocates_nothing(const fcm::FlowTransformerConfig& cfg) {
+void check_flow_loop_allocates_nothing(const fcm::FlowTransformerConfig& cfg, fcm::GemmKernel kernel) {
   using T = typename Block::Scalar;
   using Net = fcm::FlowTransformer<Block>;
   Net net(cfg);
   randomize<T>(net, 40);
+  net.set_sampling_kernel(kernel);
   const Matrix<T> text = random<T>(kTextPad.rows(), cfg.text_dim, 41);
   const Padding one_pad(5, {4}), one_text_pad(3, {3});
   const Matrix<T> one_text = random<T>(one_text_pad.rows(), cfg.text_dim, 42);
@@ -491,8 +680,8 @@ void check_flow_loop_allocates_nothing(const fcm::FlowTransformerConfig& cfg) {
       fcm::FlowMatching<fcm::Euler<T>> euler(fc);
       fcm::FlowMatching<fcm::Heun<T>> heun(fc);
       fcm::FlowMatching<fcm::RK4<T>> rk4(fc);
-      INFO("threads " << threads << ", split " << static_cast<int>(split) << ", cfg " << cfg_on << ", memo limit "
-                       << memo_limit);
+      INFO(fcm::kernel_name(kernel) << " kernel, threads " << threads << ", split " << static_cast<int>(split)
+                                    << ", cfg " << cfg_on << ", memo limit " << memo_limit);
       CHECK(allocations_after_step_one(euler, net, text, kTextPad, kPad, cfg.latent_dim) == 0);
       CHECK(allocations_after_step_one(heun, net, text, kTextPad, kPad, cfg.latent_dim) == 0);
       CHECK(allocations_after_step_one(rk4, net, text, kTextPad, kPad, cfg.latent_dim) == 0);
@@ -522,8 +711,10 @@ TEST_CASE("the flow and diffusion sampling loops allocate nothing after the firs
     WARN("SKIPPED: a sanitizer (ASan or TSan) owns malloc in this build, so allocations are not counted");
     return;
   }
-  check_flow_loop_allocates_nothing<fcm::OrbitBlock<float>>(kernel_config());
-  check_flow_loop_allocates_nothing<fcm::OrbitBlock<double>>(config());
+  for (const auto kernel : packed_kernels_here())  // every kernel this CPU runs, and Eigen's product
+    check_flow_loop_allocates_nothing<fcm::OrbitBlock<float>>(kernel_config(), kernel);
+  check_flow_loop_allocates_nothing<fcm::OrbitBlock<float>>(kernel_config(), fcm::GemmKernel::eigen);
+  check_flow_loop_allocates_nothing<fcm::OrbitBlock<double>>(config(), fcm::GemmKernel::eigen);
 }
 
 TEST_CASE("the flow and diffusion sampling loops allocate nothing after the first step with Nova blocks", "[flow][alloc]") {
@@ -531,8 +722,10 @@ TEST_CASE("the flow and diffusion sampling loops allocate nothing after the firs
     WARN("SKIPPED: a sanitizer (ASan or TSan) owns malloc in this build, so allocations are not counted");
     return;
   }
-  check_flow_loop_allocates_nothing<fcm::NovaBlock<float>>(kernel_config());
-  check_flow_loop_allocates_nothing<fcm::NovaBlock<double>>(config());
+  for (const auto kernel : packed_kernels_here())  // every kernel this CPU runs, and Eigen's product
+    check_flow_loop_allocates_nothing<fcm::NovaBlock<float>>(kernel_config(), kernel);
+  check_flow_loop_allocates_nothing<fcm::NovaBlock<float>>(kernel_config(), fcm::GemmKernel::eigen);
+  check_flow_loop_allocates_nothing<fcm::NovaBlock<double>>(config(), fcm::GemmKernel::eigen);
 }
 
 }  // namespace

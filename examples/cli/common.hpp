@@ -71,6 +71,10 @@ void add_data_option(CLI::App& app, std::string& data);                         
 // --model: required when dir is empty, otherwise optional with dir as its documented default.
 void add_model_option(CLI::App& app, std::string& dir);
 void add_sampler_options(CLI::App& app, int& steps, std::string& solver);  // --steps, --solver
+// --precision fp32|bf16 (fcm::Model::set_precision; apply it with set_precision below).
+void add_precision_option(CLI::App& app, std::string& precision);
+// The precision named by --precision on the model; what the CPU or FCM_ISA cannot run is a UsageError.
+void set_precision(fcm::AnyModel& model, const std::string& precision);
 
 // ---- outputs ---------------------------------------------------------------------------------------------
 std::string lower_extension(const std::string& path);

@@ -1,7 +1,8 @@
 // flowcomotion train-evaluator --config FILE --data ROOT --out DIR [--resume] [--steps N]
 // flowcomotion evaluate-generation [--model RUN] --evaluator DIR --data ROOT [--split test|train|val|all]
 //                                  [--replications N] [--seed S] [--json OUT] [--steps N] [--solver S]
-//                                  [--cfg S] [--threads N] [--mm-captions N] [--mm-repeats N] [--batch N]
+//                                  [--cfg S] [--threads N] [--precision fp32|bf16] [--mm-captions N]
+//                                  [--mm-repeats N] [--batch N]
 //                                  [--max-entries N] [--quiet]
 //
 // train-evaluator: the T2M evaluator (fcm/eval/t2m_evaluator.hpp) trained on the train split of a
@@ -157,7 +158,7 @@ void run_train_evaluator(const TrainEvaluatorArgs& a) {
 // ---- evaluate-generation --------------------------------------------------------------------------------
 
 struct EvaluateGenerationArgs {
-  std::string model, evaluator, data, json, split = "test", solver;
+  std::string model, evaluator, data, json, split = "test", solver, precision = "fp32";
   int replications = 20, steps = 0, threads = 1;
   std::uint64_t seed = 0;
   std::optional<double> cfg_scale;
@@ -261,6 +262,7 @@ void run_evaluate_generation(const EvaluateGenerationArgs& a) {
   const std::string evaluator_sha = fcm::sha256_file(fs::path(a.evaluator) / "evaluator.safetensors");
   fcm::AnyModel model = load_model(a.model, a.solver);
   model.set_threads(a.threads);
+  set_precision(model, a.precision);
   const fs::path root = humanml3d_root(a);
 
   HumanML3DDataset ds = open_split(root, a.split, a.quiet);
@@ -414,6 +416,8 @@ void run_evaluate_generation(const EvaluateGenerationArgs& a) {
                       {"data", root.string()},
                       {"seed", a.seed},
                       {"threads", a.threads},
+                      {"precision", a.precision},
+                      {"kernel", fcm::kernel_name(model.kernel())},
                       {"steps", a.steps},
                       {"solver", a.solver},
                       {"cfg_scale", a.cfg_scale ? nlohmann::json(*a.cfg_scale) : nlohmann::json(nullptr)}};
@@ -466,6 +470,7 @@ void add_evaluate_generation(CLI::App& app) {
   add_sampler_options(*cmd, a->steps, a->solver);
   add_optional(*cmd, "--cfg", a->cfg_scale, "guidance scale (default: the run's flow.cfg_scale)");
   cmd->add_option("--threads", a->threads, "threads for sampling (default 1)")->check(CLI::PositiveNumber);
+  add_precision_option(*cmd, a->precision);
   cmd->add_option("--mm-captions", a->mm_captions, "captions for MModality (default 100; 0 skips it)")->check(CLI::NonNegativeNumber);
   cmd->add_option("--mm-repeats", a->mm_repeats, "motions per MModality caption (default 30)")->check(CLI::PositiveNumber);
   cmd->add_option("--batch", a->batch, "R-precision batch (default 32, the protocol's)")->check(CLI::PositiveNumber);

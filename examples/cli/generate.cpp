@@ -1,6 +1,6 @@
 // flowcomotion generate --text "..." [--seconds S | --frames N] [--seed K] [--steps N]
 //                       [--solver {euler|heun|midpoint|rk4}] [--cfg S] [--model DIR] [--batch N]
-//                       [--threads N] [--features] [--quiet] --out FILE [--out FILE ...]
+//                       [--threads N] [--precision {fp32|bf16}] [--features] [--quiet] --out FILE [--out FILE ...]
 //
 // Text to motion with a trained run directory (fcm/model.hpp): one motion (or --batch N motions with seeds
 // K .. K+N-1, generated as one batch) of --frames N frames, or round(20 S) frames for --seconds S (default 120
@@ -14,6 +14,9 @@
 // guidance scale, default the run's flow.cfg_scale) change the sampler, not the model. A progress bar of the
 // solver steps goes to stderr when stderr is a terminal (not with --quiet); at the end the latency of each
 // phase (text encoding, sampling, decoding) is printed to stderr unless --quiet.
+// --precision bf16 runs the flow head's weight products in bfloat16 (fcm::Model::set_precision); the matrix
+// kernel (AVX-512, AVX2 or Eigen's, chosen from the CPU and the FCM_ISA environment variable) is named in the
+// timing line.
 // --model defaults to FCM_DEFAULT_MODEL_DIR (set by the build; "models/flowcomotion-small" otherwise).
 //
 // Errors: exit 2 for bad usage (bad option, empty text, a length outside the model's range, a model directory
@@ -40,6 +43,14 @@
 namespace fcm_cli {
 
 // The one definition, so that only this file instantiates every model type fcm::AnyModel can load.
+void set_precision(fcm::AnyModel& model, const std::string& precision) {
+  try {
+    model.set_precision(fcm::parse_precision(precision, "--precision"));
+  } catch (const fcm::ConfigError& e) {
+    throw UsageError("--precision " + precision + ": " + e.what());
+  }
+}
+
 fcm::AnyModel load_model(const std::string& dir, const std::string& solver) {
   // A model directory that does not exist is a usage error; one that exists but is broken is bad data.
   std::error_code ec;
@@ -136,6 +147,7 @@ struct GenerateArgs {
   std::string model = FCM_DEFAULT_MODEL_DIR;
   Index batch = 1;
   int threads = 1;
+  std::string precision = "fp32";
   bool features = false;
   bool quiet = false;
   std::vector<std::string> out;
@@ -162,6 +174,7 @@ void run_generate(const GenerateArgs& a) {
 
   fcm::AnyModel model = load_model(a.model, a.solver);
   model.set_threads(a.threads);
+  set_precision(model, a.precision);
   const Index lo = model.min_frames(), hi = model.max_frames();
   const Index frames = a.frames ? *a.frames
                        : a.seconds ? static_cast<Index>(std::llround(*a.seconds * fcm::motion::kFps))
@@ -219,7 +232,8 @@ void run_generate(const GenerateArgs& a) {
   if (!a.quiet) {
     const fcm::GenerationTimes& t = out.front().seconds;
     std::cerr << "flowcomotion: " << a.batch << " x " << frames << " frames (" << fixed(frames / fcm::motion::kFps, 2)
-              << " s) with " << model.description() << "; text encoding " << fixed(t.text, 3) << " s, sampling "
+              << " s) with " << model.description() << " (" << fcm::kernel_name(model.kernel()) << " kernel, "
+              << fcm::precision_name(model.precision()) << "); text encoding " << fixed(t.text, 3) << " s, sampling "
               << fixed(t.sampling, 3) << " s, decoding " << fixed(t.decoding, 3) << " s" << std::endl;
   }
 }
@@ -243,6 +257,7 @@ void add_generate(CLI::App& app) {
       ->check(CLI::Range(Index(1), Index(4096)));
   cmd->add_option("--threads", a->threads, "threads per network evaluation (results depend only on this count)")
       ->check(CLI::Range(1, 256));
+  add_precision_option(*cmd, a->precision);
   cmd->add_flag("--features", a->features, ".npy outputs hold the (T, 263) features instead of (T, 22, 3) joints");
   cmd->add_flag("--quiet", a->quiet, "no progress bar and no timings on stderr");
   cmd->add_option("--out", a->out, "output .bvh, .npy or .html (repeat for several)")->required();

@@ -33,13 +33,14 @@
 // to itself and only reads the weights (the pinned packed copy included), and the thread pool a model with
 // set_threads(k > 1) uses serialises the calls that reach it. Concurrent calls give exactly the bytes of the
 // same calls one by one (tests/model_test.cpp, also under ThreadSanitizer: docs/reliability.md). The
-// non-const members (set_threads, the writable head(), autoencoder(), representation()) change what those
+// non-const members (set_threads, set_precision, the writable head(), autoencoder(), representation()) change what those
 // calls read: call them only while no other thread uses the model, as for any standard container.
 // Errors: a motion with a NaN or inf (extreme weights can overflow) is a NumericalError, never returned;
 // a batch whose buffers would not fit in the available memory is a ConfigError before anything is allocated.
 #pragma once
 
 #include "fcm/core/abi.hpp"
+#include "fcm/core/cpu.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/memory.hpp"
 #include "fcm/core/tensor.hpp"
@@ -389,6 +390,14 @@ class Model {
   void set_threads(int threads) { head_->network().set_threads(threads); }
   int threads() const { return head_->network().threads(); }
 
+  // The arithmetic of the flow head's weight products while sampling (FlowTransformer::set_precision): fp32
+  // by default; bf16 on CPUs with AVX-512 BF16 (else a ConfigError), about twice as fast at the paper's
+  // size, with differences from fp32 measured in docs/benchmarks.md. Re-packs the pinned weights.
+  void set_precision(Precision p) { head_->network().set_precision(p); }
+  Precision precision() const { return head_->network().precision(); }
+  // The matrix-product kernel sampling runs on (core/cpu.hpp: chosen from the CPU and FCM_ISA).
+  GemmKernel kernel() const { return head_->network().sampling_kernel(); }
+
   // ---- the stages, for research ---------------------------------------------------------------------
   const run::TrainConfig& config() const { return cfg_; }  // stage 3's (its "flow" section is the head's)
   const std::filesystem::path& directory() const { return dir_; }
@@ -515,6 +524,9 @@ class AnyModel {
   // "hybrid representation (stage 2), orbit block, flow matching, euler"
   std::string description() const { return impl_->description(); }
   void set_threads(int threads) { impl_->set_threads(threads); }
+  void set_precision(Precision p) { impl_->set_precision(p); }
+  Precision precision() const { return impl_->precision(); }
+  GemmKernel kernel() const { return impl_->kernel(); }
   // Model::coverage of the loaded model (text::no_known_word_message words a refusal).
   std::optional<text::WordCoverage> coverage(std::string_view caption) const { return impl_->coverage(caption); }
 
@@ -529,6 +541,9 @@ class AnyModel {
     virtual const run::TrainConfig& config() const = 0;
     virtual std::string description() const = 0;
     virtual void set_threads(int) = 0;
+    virtual void set_precision(Precision) = 0;
+    virtual Precision precision() const = 0;
+    virtual GemmKernel kernel() const = 0;
     virtual std::optional<text::WordCoverage> coverage(std::string_view) const = 0;
   };
   template <class M>
@@ -548,6 +563,9 @@ class AnyModel {
              " block, " + M::generator_name();
     }
     void set_threads(int t) override { model.set_threads(t); }
+    void set_precision(Precision p) override { model.set_precision(p); }
+    Precision precision() const override { return model.precision(); }
+    GemmKernel kernel() const override { return model.kernel(); }
     std::optional<text::WordCoverage> coverage(std::string_view c) const override { return model.coverage(c); }
     M model;
   };

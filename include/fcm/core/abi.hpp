@@ -1,11 +1,14 @@
 // The library's version, and the ABI namespace: every fcm entity lives in an inline namespace whose name spells the build options that
 // change what the headers compile to, e.g. fcm::abi_v0_1_generic_pool::Linear<float>.
 //
-// fcm is header-only, and a few headers compile differently by flag: the AVX-512 kernel of Linear exists only
-// under __AVX512F__, ForkJoin is an OpenMP team under _OPENMP and a thread pool without it. Two translation
-// units of one program built with different flags would otherwise both emit, say, fcm::Linear<float>::pack()
-// under one mangled name with two different bodies, and the linker would keep one of them for both: an ODR
-// violation that links silently and may run AVX-512 instructions in the part built for a plain x86-64.
+// fcm is header-only, and its inline code compiles differently by flag: every Eigen expression inside it is
+// vectorised for the translation unit's -m flags (AVX-512 under __AVX512F__), and ForkJoin is an OpenMP team
+// under _OPENMP and a thread pool without it. Two translation units of one program built with different flags
+// would otherwise both emit, say, fcm::LayerNorm<float>::forward() under one mangled name with two different
+// bodies, and the linker would keep one of them for both: an ODR violation that links silently and may run
+// AVX-512 instructions in the part built for a plain x86-64. (The packed matrix kernels are the exception:
+// they carry their own target attributes and are chosen at run time, so they are the same code under any
+// flags: core/packed_gemm.hpp.)
 // With the flags in the namespace, each translation unit gets its own symbols (two copies of the code, both
 // correct); a type passed between two such units fails to link instead of misbehaving. Source code is not
 // affected: `fcm::Linear<float>` names the inline namespace's class, and a user's specialisation of an fcm

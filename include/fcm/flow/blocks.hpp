@@ -21,10 +21,12 @@
 #pragma once
 
 #include "fcm/core/abi.hpp"
+#include "fcm/core/cpu.hpp"
 #include "fcm/core/parallel.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
+#include "fcm/core/vector_kernels.hpp"
 #include "fcm/nn/attention.hpp"
 #include "fcm/nn/dropout.hpp"
 #include "fcm/nn/mlp.hpp"
@@ -32,7 +34,9 @@
 #include "fcm/nn/norm.hpp"
 
 #include <algorithm>
+#include <cmath>
 #include <string>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -132,6 +136,8 @@ struct FlowBlockWorkspace {
 template <class T>
 struct FlowBlockPacked {
   PackedWeight<T> sa_q, sa_k, sa_v, sa_out, ca_q, ca_out, fc1, fc2;
+  // The kernel family the attention heads and the GELU run with too (core/vector_kernels.hpp; eigen: Eigen's).
+  GemmKernel kernel = GemmKernel::eigen;
 };
 
 // One block evaluation on the sampling path and what all its branches read: the residual stream h, rows m0..
@@ -188,6 +194,11 @@ struct FlowBlockPass {
   void mlp(const Mlp<T>& mlp, Epilogue&& epilogue) const {
     detail::split_columns(par, ws.hidden.cols(), [&](Index c0, Index nc, int) {
       mlp.fc1().forward_columns(ws.a, pk.fc1, ws.hidden, c0, nc);
+      if constexpr (std::is_same_v<T, float>) {
+        if (mlp.activation().form() == GeluForm::Tanh &&
+            detail::gelu_tanh_rows(pk.kernel, ws.hidden.data() + c0, ws.hidden.rows(), nc, ws.hidden.cols()))
+          return;
+      }
       mlp.activation().forward_inplace(ws.hidden.middleCols(c0, nc));
     });
     detail::split_columns(par, ws.u.cols(), [&](Index c0, Index nc, int) {
@@ -229,7 +240,12 @@ struct FlowBlockPass {
         if (live > 0) {
           attn.q_head_norm(ws.q, b * pad.time, lq, hh);
           if (k_to_norm) attn.k_head_norm(*k_to_norm, kb * kpad.time, lk, hh);
-          attn.attend_head(ws.q, k, v, b * pad.time, lq, kb * kpad.time, lk, hh, ws.o, s, red);
+          bool done = false;
+          if constexpr (std::is_same_v<T, float>)
+            done = detail::attend_head_kernel(pk.kernel, ws.q.data(), ws.q.cols(), b * pad.time, lq, k.data(), k.cols(),
+                                              v.data(), v.cols(), kb * kpad.time, lk, hh * hd, hd,
+                                              1.0f / std::sqrt(static_cast<float>(hd)), ws.o.data(), ws.o.cols());
+          if (!done) attn.attend_head(ws.q, k, v, b * pad.time, lq, kb * kpad.time, lk, hh, ws.o, s, red);
         }
         if (live < pad.time) ws.o.block(b * pad.time + live, hh * hd, pad.time - live, hd).setZero();
       }
@@ -311,10 +327,12 @@ class FlowBlockBase {
   Index modulation_width() const { return adaln_.out_width(); }
 
   // Packed copies of the latent-side weights for infer() (valid until the weights change).
-  FlowBlockPacked<T> pack_weights() const {
+  FlowBlockPacked<T> pack_weights(GemmKernel k = gemm_kernel()) const {
     const Attention &sa = self_attn_, &ca = cross_attn_;
-    return {sa.q_proj().pack(), sa.k_proj().pack(), sa.v_proj().pack(), sa.out_proj().pack(),
-            ca.q_proj().pack(), ca.out_proj().pack(), mlp_.fc1().pack(),  mlp_.fc2().pack()};
+    FlowBlockPacked<T> p{sa.q_proj().pack(k), sa.k_proj().pack(k), sa.v_proj().pack(k), sa.out_proj().pack(k),
+                         ca.q_proj().pack(k), ca.out_proj().pack(k), mlp_.fc1().pack(k),  mlp_.fc2().pack(k)};
+    p.kernel = std::is_same_v<T, float> ? k : GemmKernel::eigen;
+    return p;
   }
 
   // The sampling path: h [B*n, dim] <- forward_cached(h, pad, c, kv), where rows m0 .. m0+B-1 of `mod` are

@@ -14,6 +14,7 @@
 #pragma once
 
 #include "fcm/core/abi.hpp"
+#include "fcm/core/cpu.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/rng.hpp"
 #include "fcm/core/tensor.hpp"
@@ -30,9 +31,11 @@
 #include <cmath>
 #include <cstddef>
 #include <memory>
+#include <optional>
 #include <span>
 #include <string>
 #include <string_view>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -87,6 +90,7 @@ template <class T>
 struct FlowPackedWeights {
   std::vector<FlowBlockPacked<T>> blocks;
   PackedWeight<T> input, final;
+  GemmKernel kernel = GemmKernel::eigen;  // the kernel they were packed for (core/cpu.hpp)
 };
 
 template <class T>
@@ -100,7 +104,7 @@ struct FlowCondition {
   // [B, d] x [d, chunks*d] product per step, which streams the whole adaLN weight for 2 rows.
   std::vector<T> step_times;          // [K]
   std::vector<Matrix<T>> step_mod;    // per block, then the final layer: [K*B, chunks*d], row k*B + b
-  // Also from prepare_times: the latent-side weights in the GEMM kernel's layout (empty without AVX-512).
+  // Also from prepare_times: the latent-side weights in the GEMM kernel's layout (empty with Eigen's product).
   // A copy of the weights (~13 MB per block at the paper's size), valid only for the weights it was built
   // from; shared with the network's pinned copy when it has one (FlowTransformer::pin_weights).
   std::shared_ptr<const FlowPackedWeights<T>> packed;
@@ -356,6 +360,32 @@ class FlowTransformer {
   void unpin_weights() { pinned_.weights.reset(); }
   bool weights_pinned() const { return pinned_.weights != nullptr; }
 
+  // The arithmetic of the latent-side weight products on the sampling path (a runtime setting, like the
+  // threads): fp32 (the default; the fastest fp32 kernel of this CPU) or bf16 (weights and activations
+  // rounded to bfloat16, sums in float: AVX-512 BF16 only, else a ConfigError here). The training path and
+  // forward() always compute in T. A pinned copy is re-packed.
+  void set_precision(Precision p) {
+    if (p != Precision::fp32 && !std::is_same_v<T, float>)
+      throw ConfigError("FlowTransformer::set_precision: bf16 sampling needs a float network");
+    set_sampling_kernel(gemm_kernel(p));  // gemm_kernel refuses what this CPU (or FCM_ISA) cannot run
+  }
+  Precision precision() const {
+    return sampling_kernel() == GemmKernel::avx512_bf16 ? Precision::bf16 : Precision::fp32;
+  }
+  // The kernel itself (core/cpu.hpp), for benchmarks and tests that compare kernels in one process: any
+  // kernel this CPU runs, whatever FCM_ISA says (else a ConfigError). Eigen for a double network.
+  void set_sampling_kernel(GemmKernel k) {
+    if (!kernel_supported(k))
+      throw ConfigError(std::string("FlowTransformer::set_sampling_kernel: this CPU cannot run the ") + kernel_name(k) +
+                        " kernel");
+    kernel_ = k;
+    if (pinned_.weights) pin_weights();
+  }
+  GemmKernel sampling_kernel() const {
+    if constexpr (!std::is_same_v<T, float>) return GemmKernel::eigen;
+    return kernel_ ? *kernel_ : gemm_kernel(Precision::fp32);
+  }
+
   // The most memory prepare_times() may spend on precomputed adaLN outputs (a runtime setting; see there).
   void set_step_memo_limit(std::size_t bytes) { step_memo_limit_ = bytes; }
   std::size_t step_memo_limit() const { return step_memo_limit_; }
@@ -485,12 +515,13 @@ class FlowTransformer {
 
   std::shared_ptr<const FlowPackedWeights<T>> pack_weights() const {
     auto p = std::make_shared<FlowPackedWeights<T>>();
+    p->kernel = sampling_kernel();
     p->blocks.resize(blocks_.size());
     ForkJoin(threads_).split(static_cast<Index>(blocks_.size()), [&](Index b0, Index b1, int) {
-      for (Index i = b0; i < b1; ++i) p->blocks[static_cast<size_t>(i)] = blocks_[static_cast<size_t>(i)].pack_weights();
+      for (Index i = b0; i < b1; ++i) p->blocks[static_cast<size_t>(i)] = blocks_[static_cast<size_t>(i)].pack_weights(p->kernel);
     });
-    p->input = input_.pack();
-    p->final = final_proj_.pack();
+    p->input = input_.pack(p->kernel);
+    p->final = final_proj_.pack(p->kernel);
     return p;
   }
 
@@ -573,6 +604,7 @@ class FlowTransformer {
   FlowTransformerConfig cfg_;
   int threads_ = 1;
   Split split_ = Split::Auto;
+  std::optional<GemmKernel> kernel_;  // unset: gemm_kernel(fp32), resolved when first packing
   std::size_t step_memo_limit_ = std::size_t(64) << 20;
   Silu<T> act_;  // the SiLU in front of every adaLN (inside AdaLnModulation in the training path)
   // See pin_weights(). A copy of the network is not pinned: its weights are its own to change.

@@ -2,7 +2,9 @@
 #pragma once
 
 #include "fcm/core/abi.hpp"
+#include "fcm/core/cpu.hpp"
 #include "fcm/core/gemm.hpp"
+#include "fcm/core/packed_gemm.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -11,94 +13,7 @@
 #include <type_traits>
 #include <vector>
 
-#if defined(__AVX512F__)
-#include <immintrin.h>
-#endif
-
 namespace fcm::inline FCM_ABI {
-
-// A Linear weight re-laid for the float AVX-512 kernel below: panel p holds W[32p .. 32p+32)^T as [in][32]
-// (k-major, 32 output columns contiguous). Empty where the kernel is not compiled in (double, or no
-// AVX-512), or out is not a multiple of 32: forward_columns then uses Eigen. A copy of the weights, so only
-// valid until they change (like MultiHeadAttention::KvCache).
-template <class T>
-struct PackedWeight {
-  std::vector<T> panels;
-  Index in = 0, out = 0;
-  bool empty() const { return panels.empty(); }
-};
-
-namespace detail {
-
-constexpr Index kPanelWidth = 32;
-
-#if defined(__AVX512F__)
-// y[r, 0..32) = (accumulate ? y : init) + sum_k x[r*ldx + k] p[k*32 + 0..32), r < R. init = bias or nullptr.
-// R x 2 registers of accumulators, one broadcast of x and two loads of p per k: for R = 14, 28 of the 32
-// zmm registers; Eigen's general kernel reached ~120 GFLOP/s at the flow head's shapes, this ~190.
-template <int R>
-inline void gemm_tile(const float* x, Index ldx, const float* p, Index kc, float* y, Index ldy, const float* init,
-                      bool accumulate) {
-  __m512 acc[R][2];
-  for (int r = 0; r < R; ++r) {
-    if (accumulate) {
-      acc[r][0] = _mm512_loadu_ps(y + r * ldy);
-      acc[r][1] = _mm512_loadu_ps(y + r * ldy + 16);
-    } else if (init) {
-      acc[r][0] = _mm512_loadu_ps(init);
-      acc[r][1] = _mm512_loadu_ps(init + 16);
-    } else {
-      acc[r][0] = acc[r][1] = _mm512_setzero_ps();
-    }
-  }
-  for (Index k = 0; k < kc; ++k) {
-    const __m512 b0 = _mm512_loadu_ps(p + k * 32), b1 = _mm512_loadu_ps(p + k * 32 + 16);
-#pragma GCC unroll 14
-    for (int r = 0; r < R; ++r) {
-      const __m512 a = _mm512_set1_ps(x[r * ldx + k]);
-      acc[r][0] = _mm512_fmadd_ps(a, b0, acc[r][0]);
-      acc[r][1] = _mm512_fmadd_ps(a, b1, acc[r][1]);
-    }
-  }
-  for (int r = 0; r < R; ++r) {
-    _mm512_storeu_ps(y + r * ldy, acc[r][0]);
-    _mm512_storeu_ps(y + r * ldy + 16, acc[r][1]);
-  }
-}
-
-// Columns [c0, c0 + nc) (multiples of 32) of y [m, out] (row stride ldy) = x [m, k] (row stride ldx) W^T + b.
-inline void packed_gemm(const float* x, Index ldx, Index m, Index k, const PackedWeight<float>& w, const float* bias,
-                        float* y, Index ldy, Index c0, Index nc) {
-  // Rows of x 4 KiB apart share L1 sets; 14 of them thrash the 12-way L1, so such x is copied per k-block
-  // into a buffer of row stride kc. k-blocks of 256 keep the panel slice and the x rows in L1/L2 for k > 512.
-  const Index kc_max = k <= 512 ? k : 256;
-  const bool copy_x = (ldx % 1024) == 0;
-  thread_local std::vector<float> xbuf;
-  if (copy_x) xbuf.resize(static_cast<size_t>(m * kc_max));
-  for (Index k0 = 0; k0 < k; k0 += kc_max) {
-    const Index kc = std::min(kc_max, k - k0);
-    const float* xs = x + k0;
-    Index lds = ldx;
-    if (copy_x) {
-      for (Index i = 0; i < m; ++i) std::copy(x + i * ldx + k0, x + i * ldx + k0 + kc, xbuf.data() + i * kc);
-      xs = xbuf.data();
-      lds = kc;
-    }
-    for (Index c = c0; c < c0 + nc; c += kPanelWidth) {
-      const float* panel = w.panels.data() + (c / kPanelWidth) * k * kPanelWidth + k0 * kPanelWidth;
-      const float* init = bias ? bias + c : nullptr;
-      const bool acc = k0 > 0;
-      Index i = 0;
-      for (; i + 14 <= m; i += 14) gemm_tile<14>(xs + i * lds, lds, panel, kc, y + i * ldy + c, ldy, init, acc);
-      for (; i + 7 <= m; i += 7) gemm_tile<7>(xs + i * lds, lds, panel, kc, y + i * ldy + c, ldy, init, acc);
-      for (; i + 2 <= m; i += 2) gemm_tile<2>(xs + i * lds, lds, panel, kc, y + i * ldy + c, ldy, init, acc);
-      for (; i < m; ++i) gemm_tile<1>(xs + i * lds, lds, panel, kc, y + i * ldy + c, ldy, init, acc);
-    }
-  }
-}
-#endif
-
-}  // namespace detail
 
 struct LinearConfig {
   Index in = 0;
@@ -157,41 +72,24 @@ class Linear {
     forward_columns(x, y, 0, cfg_.out);
   }
 
-  // The weight in the kernel's layout (empty where there is no kernel; see PackedWeight).
-  PackedWeight<T> pack() const {
-    PackedWeight<T> p;
-#if defined(__AVX512F__)
-    if constexpr (std::is_same_v<T, float>) {
-      if (cfg_.out % detail::kPanelWidth != 0) return p;
-      const Index w = detail::kPanelWidth, in = cfg_.in;
-      p.in = in;
-      p.out = cfg_.out;
-      p.panels.resize(static_cast<size_t>(cfg_.out * in));
-      for (Index panel = 0; panel < cfg_.out / w; ++panel)
-        for (Index j = 0; j < w; ++j) {
-          const T* row = weight_.value.row(panel * w + j).data();
-          T* dst = p.panels.data() + panel * in * w + j;
-          for (Index k = 0; k < in; ++k) dst[k * w] = row[k];
-        }
-    }
-#endif
-    return p;
+  // The weight in the layout of `kernel` (core/packed_gemm.hpp; by default the fastest fp32 kernel this CPU
+  // has, core/cpu.hpp): empty (kernel eigen) for double, out not a multiple of 32, or no kernel.
+  PackedWeight<T> pack(GemmKernel kernel = gemm_kernel()) const {
+    return pack_weight<T>(weight_.value.data(), cfg_.out, cfg_.in, kernel);
   }
 
-  // forward_columns through the packed weight when it fits (float, AVX-512, c0 and nc multiples of 32), else
-  // through Eigen. Sums in a different order than Eigen: equal to ~1e-6 relative, not bit for bit.
+  // forward_columns through the packed weight when it fits (a packed kernel, c0 and nc multiples of 32),
+  // else through Eigen. Sums in a different order than Eigen: equal to ~1e-6 relative, not bit for bit (the
+  // bf16 kernel: to bf16's rounding of x and W, ~4e-3 relative per term).
   void forward_columns(const Matrix<T>& x, const PackedWeight<T>& packed, Matrix<T>& y, Index c0, Index nc) const {
-#if defined(__AVX512F__)
     if constexpr (std::is_same_v<T, float>) {
       if (!packed.empty() && packed.in == x.cols() && packed.out == y.cols() && c0 % detail::kPanelWidth == 0 &&
           nc % detail::kPanelWidth == 0) {
-        detail::packed_gemm(x.data(), x.cols(), x.rows(), x.cols(), packed, cfg_.bias ? bias_.value.data() : nullptr,
-                            y.data(), y.cols(), c0, nc);
+        detail::packed_gemm(x.data(), x.cols(), x.rows(), packed, cfg_.bias ? bias_.value.data() : nullptr, y.data(),
+                            y.cols(), c0, nc);
         return;
       }
     }
-#endif
-    (void)packed;
     forward_columns(x, y, c0, nc);
   }
 
