@@ -8,8 +8,10 @@ set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 prompt=${1:-"a person walks forward, then turns left"}
 prefix=${2:-motion}
-"$here/scripts/setup.sh"
-(cd "$here" && cmake --preset default >/dev/null)
+# Only the build's packages (not the tests' Blender, Chromium, PyTorch), and only the tool's targets: the
+# first motion is what this command is for. scripts/test.sh later turns the tests back on in the same build.
+"$here/scripts/setup.sh" --build-only
+(cd "$here" && cmake --preset default -DFCM_BUILD_TESTS=OFF -DFCM_BUILD_BENCHMARKS=OFF >/dev/null)
 cmake --build "$here/build" --target flowcomotion -j "$(nproc)"
 # shellcheck disable=SC2086
 "$here/build/examples/flowcomotion" generate --text "$prompt" ${FCM_GENERATE_ARGS:-} \

@@ -1,11 +1,22 @@
 #!/usr/bin/env bash
 # Installs every Debian package that building, testing and benchmarking fcm needs, and any named as arguments.
+#   scripts/setup.sh [--build-only] [PACKAGE...]
+# --build-only: just what building the library and the flowcomotion tool needs (scripts/demo.sh: the first
+# motion should not wait for Blender, Chromium and PyTorch, which only the tests use).
 # Idempotent: prints nothing and changes nothing when all of them are present. Needs root (or sudo) only when installing.
 set -euo pipefail
+
+build_only=0
+if [ "${1:-}" = "--build-only" ]; then
+  build_only=1
+  shift
+fi
 
 packages=(
   g++ cmake ninja-build pkg-config
   libeigen3-dev xtensor-dev xtl-dev librange-v3-dev nlohmann-json3-dev libcli11-dev
+)
+test_packages=(
   catch2 libbenchmark-dev
   # the PyTorch peer of the parity tests and side-by-side benchmarks; OpenBLAS so torch does not fall back
   # to the reference BLAS that Debian installs by default
@@ -15,6 +26,7 @@ packages=(
   # third-party checks of our outputs: Blender imports exported BVH; headless Chromium renders the viewer
   blender chromium fonts-dejavu-core
 )
+[ "$build_only" -eq 1 ] || packages+=("${test_packages[@]}")
 # Extra packages a script needs beyond these (scripts/fuzz.sh: clang), as arguments.
 packages+=("$@")
 
