@@ -165,12 +165,19 @@ void BM_FlowSample(benchmark::State& state) {
   fc.steps = kSteps;
   fc.cfg_scale = 2.0;
   fcm::FlowMatching<Solver> fm(fc);
+  Matrix<float> z;
   for (auto _ : state) {
     fcm::Rng rng(11);
-    const Matrix<float> z = fm.sample(s.model, s.text, s.text_pad, s.pad, s.cfg.latent_dim, rng);
+    z = fm.sample(s.model, s.text, s.text_pad, s.pad, s.cfg.latent_dim, rng);
     benchmark::DoNotOptimize(z.data());
   }
   set_flops(state, fm.evaluations() * velocity_flops<Block>(s.cfg, 2, kFrames, kTokens));
+  if (kernel == fcm::GemmKernel::avx512_bf16) {  // what bf16 changes: the same sample (seed) in fp32, untimed
+    s.model.set_precision(fcm::Precision::fp32);
+    fcm::Rng rng(11);
+    const Matrix<float> ref = fm.sample(s.model, s.text, s.text_pad, s.pad, s.cfg.latent_dim, rng);
+    state.counters["latent_rel_diff"] = static_cast<double>((z - ref).cwiseAbs().maxCoeff() / ref.cwiseAbs().maxCoeff());
+  }
 }
 
 // Per-operation profile of one Orbit block evaluation on the sampling path (the pieces OrbitBlock::infer
