@@ -138,7 +138,7 @@ void add_sampler_options(CLI::App& app, int& steps, std::string& solver) {
 
 void add_precision_option(CLI::App& app, std::string& precision) {
   app.add_option("--precision", precision,
-                 "fp32 (default) or bf16: the flow head's weight products in bfloat16 (AVX-512 BF16 CPUs; about 2x "
+                 "fp32 (default) or bf16: the flow head's weight products in bfloat16 (AVX-512 BF16 CPUs; about 1.7x "
                  "faster at the paper's size, slightly different motion)")
       ->check(CLI::IsMember({"fp32", "bf16"}));
 }

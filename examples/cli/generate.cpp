@@ -42,7 +42,6 @@
 
 namespace fcm_cli {
 
-// The one definition, so that only this file instantiates every model type fcm::AnyModel can load.
 void set_precision(fcm::AnyModel& model, const std::string& precision) {
   try {
     model.set_precision(fcm::parse_precision(precision, "--precision"));
@@ -51,6 +50,7 @@ void set_precision(fcm::AnyModel& model, const std::string& precision) {
   }
 }
 
+// The one definition, so that only this file instantiates every model type fcm::AnyModel can load.
 fcm::AnyModel load_model(const std::string& dir, const std::string& solver) {
   // A model directory that does not exist is a usage error; one that exists but is broken is bad data.
   std::error_code ec;

@@ -391,8 +391,8 @@ class Model {
   int threads() const { return head_->network().threads(); }
 
   // The arithmetic of the flow head's weight products while sampling (FlowTransformer::set_precision): fp32
-  // by default; bf16 on CPUs with AVX-512 BF16 (else a ConfigError), about twice as fast at the paper's
-  // size, with differences from fp32 measured in docs/benchmarks.md. Re-packs the pinned weights.
+  // by default; bf16 on CPUs with AVX-512 BF16 (else a ConfigError), ~1.7x faster at the paper's size,
+  // with the speed and the differences from fp32 measured in docs/benchmarks.md. Re-packs the pinned weights.
   void set_precision(Precision p) { head_->network().set_precision(p); }
   Precision precision() const { return head_->network().precision(); }
   // The matrix-product kernel sampling runs on (core/cpu.hpp: chosen from the CPU and FCM_ISA).

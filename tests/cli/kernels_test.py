@@ -74,7 +74,8 @@ with tempfile.TemporaryDirectory(prefix="fcm-kernels-") as tmp:
             diff = float(np.abs(joints - ref).max())
             # fp32 kernels differ from Eigen's product in the order of their sums only (~1e-6 relative per
             # product); through 40 ODE steps and the decoder that stays far below a millimetre. bf16 rounds
-            # every product's operands: measured ~1 cm at most on this prompt (docs/benchmarks.md), bound 5 cm.
+            # every product's operands: measured 8.6-12 mm on this prompt and seed, bound 5 cm (docs/benchmarks.md
+            # has the spread over 48 prompts x 4 seeds).
             bound = 0.05 if name == "bf16" else 1e-3
             print(f"{name}: max |joints - eigen's| = {diff * 1000:.3f} mm (bound {bound * 1000:.0f} mm)")
             if diff > bound:
