@@ -238,25 +238,34 @@ with tempfile.TemporaryDirectory() as tmp:
 
     # A batch whose buffers cannot fit the process's memory limit (ulimit -d 1 GiB; the tiny model's 4096 x 128
     # frames need about 2 GiB): refused at once, before allocating, with the estimate and what is available.
-    t0 = time.monotonic()
-    batch_out = os.path.join(tmp, "batch.npy")
-    gib = 1 << 30
+    # An AddressSanitizer build cannot start under such a limit (its shadow-memory reservation counts against
+    # RLIMIT_DATA) and the largest batch the CLI accepts fits this machine's memory, so there the case is skipped.
+    with open(args.binary, "rb") as f:
+        asan_tool = b"__asan_init" in f.read()
+    if asan_tool:
+        print("SKIP: huge batch (an ASan-instrumented tool cannot run under RLIMIT_DATA)")
+    else:
+        t0 = time.monotonic()
+        batch_out = os.path.join(tmp, "batch.npy")
+        gib = 1 << 30
 
-    def data_limit():
-        resource.setrlimit(resource.RLIMIT_DATA, (gib, gib))
-    p = subprocess.run([args.binary, "generate", "--model", ref, "--text", "a person walks forward", "--frames", "128",
-                        "--batch", "4096", "--quiet", "--out", batch_out], capture_output=True, text=True, preexec_fn=data_limit)
-    if p.returncode != 1:
-        failures.append(f"huge batch: exit {p.returncode}, wanted 1: {p.stderr[-600:]}")
-    took = time.monotonic() - t0
-    lines = p.stderr.strip().splitlines()
-    if len(lines) != 1 or "need about" not in lines[0] or "smaller batches" not in lines[0] or took > 10:
-        failures.append(f"huge batch: expected one line with the estimate within seconds, got {p.stderr[-600:]!r} after {took:.1f} s")
-    if any(n.startswith("batch") for n in os.listdir(tmp)):
-        failures.append("huge batch: left an output behind")
+        def data_limit():
+            resource.setrlimit(resource.RLIMIT_DATA, (gib, gib))
+        p = subprocess.run([args.binary, "generate", "--model", ref, "--text", "a person walks forward", "--frames",
+                            "128", "--batch", "4096", "--quiet", "--out", batch_out], capture_output=True, text=True,
+                           preexec_fn=data_limit)
+        if p.returncode != 1:
+            failures.append(f"huge batch: exit {p.returncode}, wanted 1: {p.stderr[-600:]}")
+        took = time.monotonic() - t0
+        lines = p.stderr.strip().splitlines()
+        if len(lines) != 1 or "need about" not in lines[0] or "smaller batches" not in lines[0] or took > 10:
+            failures.append(f"huge batch: expected one line with the estimate within seconds, got {p.stderr[-600:]!r} after {took:.1f} s")
+        if any(n.startswith("batch") for n in os.listdir(tmp)):
+            failures.append("huge batch: left an output behind")
 
 for f in failures:
     print("FAIL:", f)
 if failures:
     sys.exit(1)
-print("OK: kill anywhere (stages 1 and 3), full disk, NaN stop, verified model files, memory limit")
+print("OK: kill anywhere (stages 1 and 3), full disk, NaN stop, verified model files, " +
+      ("memory limit skipped (ASan)" if asan_tool else "memory limit"))
