@@ -8,6 +8,7 @@
 
 #include <fcm/core/cpu.hpp>
 #include <fcm/core/gemm.hpp>
+#include <fcm/core/matmul.hpp>
 #include <fcm/core/packed_gemm.hpp>
 #include <fcm/core/parallel.hpp>
 #include <fcm/core/vector_kernels.hpp>
@@ -172,7 +173,8 @@ TEST_CASE("every packed fp32 kernel equals Eigen's product at every row count, d
       REQUIRE(packed.kernel == kernel);  // packed for this kernel: it is what runs below
       for (Index rows : {Index(1), Index(3), Index(6), Index(14), Index(15), Index(23), Index(98)}) {
         const Matrix<float> x = random<float>(rows, in, 21);
-        const Matrix<float> ref = lin.forward(x);
+        // Eigen's product (Linear::forward itself runs the packed tiles now: core/matmul.hpp)
+        const Matrix<float> ref = (x * lin.weight().value.transpose()).rowwise() + lin.bias().value.row(0);
         Matrix<float> y = Matrix<float>::Constant(rows, 96, 7.0f);
         lin.forward_columns(x, packed, y, 0, 32);
         lin.forward_columns(x, packed, y, 32, 64);
@@ -181,6 +183,69 @@ TEST_CASE("every packed fp32 kernel equals Eigen's product at every row count, d
       }
     }
   }
+}
+
+TEST_CASE("matmul equals the double product in every layout, kernel and shape, bit-identical at any thread count", "[flow][perf][kernel]") {
+  // m: under the packed threshold, a 14-row tile and remainders, more than one 336-row block; k: 1, one
+  // k-block, k-blocks of 256 with a short last one; n: under one panel, one, three and a remainder.
+  using fcm::detail::Layout;
+  std::vector<fcm::GemmKernel> kernels = packed_kernels_here();
+  kernels.push_back(fcm::GemmKernel::eigen);
+  for (const auto kernel : kernels)
+    for (Layout al : {Layout::as_is, Layout::transposed})
+      for (Layout bl : {Layout::as_is, Layout::transposed})
+        for (Index m : {Index(3), Index(29), Index(337)})
+          for (Index k : {Index(1), Index(40), Index(1025)})
+            for (Index n : {Index(31), Index(96), Index(70)})
+              for (bool accumulate : {false, true}) {
+                // Stored operands: A [m, k] or A^T [k, m]; B [k, n] or B^T [n, k]; row strides wider than the
+                // rows, so a stride mix-up reads the wrong numbers.
+                const Index ar = al == Layout::as_is ? m : k, ac = al == Layout::as_is ? k : m;
+                const Index br = bl == Layout::as_is ? k : n, bc = bl == Layout::as_is ? n : k;
+                const Matrix<float> a = random<float>(ar, ac + 3, 40), b = random<float>(br, bc + 5, 41);
+                const Matrix<float> bias = random<float>(1, n, 42), c0 = random<float>(m, n + 2, 43);
+                const Matrix<double> A = al == Layout::as_is ? Matrix<double>(a.leftCols(k).cast<double>())
+                                                             : Matrix<double>(a.leftCols(m).cast<double>().transpose());
+                const Matrix<double> B = bl == Layout::as_is ? Matrix<double>(b.leftCols(n).cast<double>())
+                                                             : Matrix<double>(b.leftCols(k).cast<double>().transpose());
+                Matrix<double> ref = A * B;
+                if (accumulate)
+                  ref += c0.leftCols(n).cast<double>();
+                else
+                  ref.rowwise() += bias.cast<double>().row(0);
+                std::optional<Matrix<float>> first;
+                for (int threads : {1, 2, 3}) {
+                  fcm::set_compute_threads(threads);
+                  Matrix<float> c = c0;
+                  fcm::matmul<float>(a.data(), a.cols(), al, m, k, b.data(), b.cols(), bl, n, bias.data(), c.data(),
+                                     c.cols(), accumulate, kernel);
+                  fcm::set_compute_threads(1);
+                  INFO(fcm::kernel_name(kernel) << " A " << (al == Layout::as_is ? "as is" : "transposed") << " B "
+                                                << (bl == Layout::as_is ? "as is" : "transposed") << " m " << m << " k "
+                                                << k << " n " << n << " accumulate " << accumulate << " threads " << threads);
+                  const double scale = std::sqrt(double(k)) * 4 + 1;
+                  CHECK((c.leftCols(n).cast<double>() - ref).cwiseAbs().maxCoeff() <= 1e-5 * scale);
+                  CHECK((c.rightCols(2) - c0.rightCols(2)).cwiseAbs().maxCoeff() == 0);  // nothing past n written
+                  if (!first)
+                    first = c;
+                  else
+                    CHECK((c - *first).cwiseAbs().maxCoeff() == 0);  // bit for bit at any thread count
+                }
+              }
+  CHECK_THROWS_AS(fcm::set_compute_threads(-1), fcm::ConfigError);
+}
+
+TEST_CASE("a split inside a split runs on the calling thread instead of waiting for itself", "[parallel]") {
+  const fcm::ForkJoin outer(2), inner(2);
+  std::atomic<int> covered{0};
+  outer.split(4, [&](Index b, Index e, int) {
+    for (Index i = b; i < e; ++i)
+      inner.split(10, [&](Index ib, Index ie, int thread) {
+        CHECK(thread == 0);  // nested: one range, on this thread
+        covered += static_cast<int>(ie - ib);
+      });
+  });
+  CHECK(covered == 40);
 }
 
 TEST_CASE("the bf16 kernel sums bf16-rounded weights and activations exactly up to float accumulation", "[flow][perf][kernel]") {

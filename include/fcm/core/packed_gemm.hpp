@@ -80,7 +80,8 @@ inline float from_bf16(std::uint16_t b) {
 // y[r, 0..32) = (accumulate ? y : init) + sum_k x[r*ldx + k] p[k*32 + 0..32), r < R. init = bias or nullptr.
 // R x 2 registers of accumulators, one broadcast of x and two loads of p per k: for R = 14, 28 of the 32
 // zmm registers; Eigen's general kernel reached ~120 GFLOP/s at the flow head's shapes, this ~190.
-template <int R>
+// XByColumns: x is stored by columns instead, element (r, k) at x[k*ldx + r] (core/matmul.hpp's dy^T x).
+template <int R, bool XByColumns = false>
 [[gnu::target("avx512f")]] inline void gemm_tile_avx512(const float* x, Index ldx, const float* p, Index kc,
                                                         float* y, Index ldy, const float* init, bool accumulate) {
   __m512 acc[R][2];
@@ -99,7 +100,7 @@ template <int R>
     const __m512 b0 = _mm512_loadu_ps(p + k * 32), b1 = _mm512_loadu_ps(p + k * 32 + 16);
 #pragma GCC unroll 14
     for (int r = 0; r < R; ++r) {
-      const __m512 a = _mm512_set1_ps(x[r * ldx + k]);
+      const __m512 a = _mm512_set1_ps(XByColumns ? x[k * ldx + r] : x[r * ldx + k]);
       acc[r][0] = _mm512_fmadd_ps(a, b0, acc[r][0]);
       acc[r][1] = _mm512_fmadd_ps(a, b1, acc[r][1]);
     }
@@ -112,8 +113,9 @@ template <int R>
 
 // ---- AVX2 + FMA, fp32 ------------------------------------------------------------------------------------
 // Half a panel: y[r, 0..16) over p's columns [0, 16) (p already offset to the half; the panel row stride
-// stays 32). 16 ymm registers: R = 6 rows x 2 accumulators, two loads of p and one broadcast.
-template <int R>
+// stays 32). 16 ymm registers: R = 6 rows x 2 accumulators, two loads of p and one broadcast. XByColumns: as
+// for gemm_tile_avx512.
+template <int R, bool XByColumns = false>
 [[gnu::target("avx2,fma")]] inline void gemm_tile_avx2(const float* x, Index ldx, const float* p, Index kc, float* y,
                                                        Index ldy, const float* init, bool accumulate) {
   __m256 acc[R][2];
@@ -132,7 +134,7 @@ template <int R>
     const __m256 b0 = _mm256_loadu_ps(p + k * 32), b1 = _mm256_loadu_ps(p + k * 32 + 8);
 #pragma GCC unroll 6
     for (int r = 0; r < R; ++r) {
-      const __m256 a = _mm256_set1_ps(x[r * ldx + k]);
+      const __m256 a = _mm256_set1_ps(XByColumns ? x[k * ldx + r] : x[r * ldx + k]);
       acc[r][0] = _mm256_fmadd_ps(a, b0, acc[r][0]);
       acc[r][1] = _mm256_fmadd_ps(a, b1, acc[r][1]);
     }

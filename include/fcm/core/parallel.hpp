@@ -42,6 +42,19 @@ inline void cpu_relax() {
 #endif
 }
 
+// Whether this thread is running a range of a multi-threaded ForkJoin::split.
+inline int& fork_join_depth() {
+  thread_local int depth = 0;
+  return depth;
+}
+inline bool inside_fork_join() { return fork_join_depth() > 0; }
+struct InsideForkJoin {
+  InsideForkJoin() { ++fork_join_depth(); }
+  ~InsideForkJoin() { --fork_join_depth(); }
+  InsideForkJoin(const InsideForkJoin&) = delete;
+  InsideForkJoin& operator=(const InsideForkJoin&) = delete;
+};
+
 #if !defined(_OPENMP)
 // Persistent workers 1..k; the caller is thread 0. One run at a time (a mutex serialises callers), and a run
 // returns only when every worker has seen it.
@@ -124,6 +137,24 @@ class WorkerPool {
 
 }  // namespace detail
 
+namespace detail {
+inline std::atomic<int>& compute_threads_slot() {
+  static std::atomic<int> threads{1};
+  return threads;
+}
+}  // namespace detail
+
+// Threads of the layers' own forward and backward (the matrix products of core/matmul.hpp, attention over
+// samples): process-wide, like torch.set_num_threads; default 1; 0 means every hardware thread. Results are
+// the same bit for bit at any count (each thread owns whole output panels, whole samples). The flow head's
+// sampler has its own per-model count (FlowTransformer::set_threads).
+inline void set_compute_threads(int threads) {
+  if (threads < 0) throw ConfigError("set_compute_threads: threads must be >= 0, got " + std::to_string(threads));
+  if (threads == 0) threads = static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+  detail::compute_threads_slot().store(threads, std::memory_order_relaxed);
+}
+inline int compute_threads() { return detail::compute_threads_slot().load(std::memory_order_relaxed); }
+
 class ForkJoin {
  public:
   explicit ForkJoin(int threads = 1) : threads_(threads) {
@@ -136,7 +167,9 @@ class ForkJoin {
   template <class F>
   void split(Index n, F&& f) const {
     if (n <= 0) return;
-    const int nt = static_cast<int>(std::min<Index>(threads_, n));
+    // Inside another split's range (a product called from a thread of a split) the range runs here: the
+    // pool runs one split at a time, so a nested one would wait for itself.
+    const int nt = detail::inside_fork_join() ? 1 : static_cast<int>(std::min<Index>(threads_, n));
     if (nt == 1) {
 #if defined(_OPENMP)
       // One thread means one: Eigen would otherwise open its own OpenMP team for the products inside f (it
@@ -155,6 +188,7 @@ class ForkJoin {
     auto range = [&](int i, int of) {
       const Index begin = n * i / of, end = n * (i + 1) / of;
       if (begin == end) return;
+      const detail::InsideForkJoin inside;
       try {
         f(begin, end, i);
       } catch (...) {

@@ -6,6 +6,7 @@
 
 #include <cmath>
 #include <string>
+#include <utility>
 
 namespace fcm::inline FCM_ABI {
 
@@ -26,6 +27,12 @@ class Gelu {
     if (form_ == GeluForm::Erf) return x.unaryExpr([](T v) { return T(0.5) * v * (T(1) + std::erf(v * T(kInvSqrt2))); });
     const auto a = x.array();
     return (T(0.5) * a * (T(1) + (T(kSqrt2OverPi) * (a + T(0.044715) * a.cube())).tanh())).matrix();
+  }
+  // The same, keeping a temporary input as the saved context instead of copying it.
+  Matrix<T> forward(Matrix<T>&& x, Context* ctx = nullptr) const {
+    Matrix<T> y = forward(static_cast<const Matrix<T>&>(x), nullptr);
+    if (ctx) ctx->x = std::move(x);
+    return y;
   }
   // In place on any block (inference into a reused buffer); same arithmetic as forward.
   template <class Block>

@@ -13,6 +13,7 @@
 
 #include "fcm/core/abi.hpp"
 #include "fcm/core/gemm.hpp"
+#include "fcm/core/parallel.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 #include "fcm/nn/linear.hpp"
@@ -319,17 +320,21 @@ class MultiHeadAttention {
     const Index heads = cfg_.heads, tq = qpad.time, tk = kpad.time;
     Matrix<T> o = Matrix<T>::Zero(q.rows(), cfg_.dim);
     if (probs) probs->assign(static_cast<size_t>(qpad.batch * heads), Matrix<T>());
-    Matrix<T> s;
-    Eigen::Matrix<T, Eigen::Dynamic, 1> red;  // per-row max, then per-row sum
-    for (Index b = 0; b < qpad.batch; ++b) {
-      const Index lq = qpad.length(b), lk = kpad.length(b);
-      if (lq == 0 || lk == 0) continue;
-      for (Index h = 0; h < heads; ++h) {
-        // s is empty after a move, so what is kept is exactly [lq, lk]
-        attend_head(q, k, v, b * tq, lq, b * tk, lk, h, o, s, red);
-        if (probs) (*probs)[static_cast<size_t>(b * heads + h)] = std::move(s);
+    // Samples split between the compute threads (core/parallel.hpp): each writes only its own rows of o and
+    // its own probabilities, so the result does not depend on the split.
+    ForkJoin(compute_threads()).split(qpad.batch, [&](Index b0, Index b1, int) {
+      Matrix<T> s;
+      Eigen::Matrix<T, Eigen::Dynamic, 1> red;  // per-row max, then per-row sum
+      for (Index b = b0; b < b1; ++b) {
+        const Index lq = qpad.length(b), lk = kpad.length(b);
+        if (lq == 0 || lk == 0) continue;
+        for (Index h = 0; h < heads; ++h) {
+          // s is empty after a move, so what is kept is exactly [lq, lk]
+          attend_head(q, k, v, b * tq, lq, b * tk, lk, h, o, s, red);
+          if (probs) (*probs)[static_cast<size_t>(b * heads + h)] = std::move(s);
+        }
       }
-    }
+    });
     return o;
   }
 
@@ -340,25 +345,28 @@ class MultiHeadAttention {
                        Matrix<T>* dv) const {
     const Index heads = cfg_.heads, tq = ctx.qpad.time, tk = ctx.kpad.time;
     const T scale = T(1) / std::sqrt(T(hd_));
-    Matrix<T> dp, ds;
-    Eigen::Matrix<T, Eigen::Dynamic, 1> red;
-    for (Index b = 0; b < ctx.qpad.batch; ++b) {
-      const Index lq = ctx.qpad.length(b), lk = ctx.kpad.length(b);
-      if (lq == 0 || lk == 0) continue;
-      for (Index h = 0; h < heads; ++h) {
-        const Matrix<T>& p = ctx.probs[static_cast<size_t>(b * heads + h)];
-        const auto d_o = dattn.block(b * tq, h * hd_, lq, hd_);
-        dp.resize(lq, lk);
-        dp.noalias() = d_o * ctx.v.block(b * tk, h * hd_, lk, hd_).transpose();
-        if (dv) dv->block(b * tk, h * hd_, lk, hd_).noalias() = p.transpose() * d_o;
-        red = (p.array() * dp.array()).rowwise().sum();
-        ds = (p.array() * (dp.array().colwise() - red.array())).matrix();
-        dq.block(b * tq, h * hd_, lq, hd_).noalias() = (scale * ds) * ctx.k.block(b * tk, h * hd_, lk, hd_);
-        if (dk)
-          dk->block(b * tk, h * hd_, lk, hd_).noalias() =
-              (scale * ds.transpose()) * ctx.q.block(b * tq, h * hd_, lq, hd_);
+    // Samples split as in attend(): each writes only its own rows of dq, dk, dv.
+    ForkJoin(compute_threads()).split(ctx.qpad.batch, [&](Index b0, Index b1, int) {
+      Matrix<T> dp, ds;
+      Eigen::Matrix<T, Eigen::Dynamic, 1> red;
+      for (Index b = b0; b < b1; ++b) {
+        const Index lq = ctx.qpad.length(b), lk = ctx.kpad.length(b);
+        if (lq == 0 || lk == 0) continue;
+        for (Index h = 0; h < heads; ++h) {
+          const Matrix<T>& p = ctx.probs[static_cast<size_t>(b * heads + h)];
+          const auto d_o = dattn.block(b * tq, h * hd_, lq, hd_);
+          dp.resize(lq, lk);
+          dp.noalias() = d_o * ctx.v.block(b * tk, h * hd_, lk, hd_).transpose();
+          if (dv) dv->block(b * tk, h * hd_, lk, hd_).noalias() = p.transpose() * d_o;
+          red = (p.array() * dp.array()).rowwise().sum();
+          ds = (p.array() * (dp.array().colwise() - red.array())).matrix();
+          dq.block(b * tq, h * hd_, lq, hd_).noalias() = (scale * ds) * ctx.k.block(b * tk, h * hd_, lk, hd_);
+          if (dk)
+            dk->block(b * tk, h * hd_, lk, hd_).noalias() =
+                (scale * ds.transpose()) * ctx.q.block(b * tq, h * hd_, lq, hd_);
+        }
       }
-    }
+    });
   }
 
   AttentionConfig cfg_;

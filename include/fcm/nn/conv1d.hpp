@@ -8,6 +8,7 @@
 #pragma once
 
 #include "fcm/core/abi.hpp"
+#include "fcm/core/matmul.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -111,10 +112,16 @@ class Conv1d {
 
     // The buffer holds cols [B*T_out, in*k] for the weight gradient, then is overwritten with dcols (same
     // shape), so the backward allocates one im2col-sized buffer, not two.
+    using detail::Layout;
     Matrix<T> buf = im2col(ctx.x, ctx.batch, ctx.time, tout);
-    weight_.grad.noalias() += dy.transpose() * buf;  // [out, B*T_out] x [B*T_out, in*k]
+    const Index rows = buf.rows(), ink = buf.cols();
+    // dW [out, in*k] += dy^T [out, B*T_out] cols [B*T_out, in*k]
+    matmul<T>(dy.data(), cfg_.out, Layout::transposed, cfg_.out, rows, buf.data(), ink, Layout::as_is, ink, nullptr,
+              weight_.grad.data(), ink, true);
     if (cfg_.bias) bias_.grad.row(0) += dy.colwise().sum();
-    buf.noalias() = dy * weight_.value;  // [B*T_out, out] x [out, in*k]
+    // dcols [B*T_out, in*k] = dy [B*T_out, out] W [out, in*k]
+    matmul<T>(dy.data(), cfg_.out, Layout::as_is, rows, cfg_.out, weight_.value.data(), ink, Layout::as_is, ink, nullptr,
+              buf.data(), ink, false);
     Matrix<T> dx = col2im(buf, ctx.batch, ctx.time, tout);
     if (padded) zero_padding(dx, in_pad);
     return dx;
@@ -146,8 +153,10 @@ class Conv1d {
     const Index tout = output_length(time);
     const Matrix<T> cols = im2col(x, batch, time, tout);
     Matrix<T> y(batch * tout, cfg_.out);
-    y.noalias() = cols * weight_.value.transpose();  // [B*T_out, in*k] x [in*k, out]
-    if (cfg_.bias) y.rowwise() += bias_.value.row(0);
+    // [B*T_out, in*k] x [in*k, out] + b, through core/matmul.hpp's packed tiles
+    matmul<T>(cols.data(), cols.cols(), detail::Layout::as_is, cols.rows(), cols.cols(), weight_.value.data(),
+              cols.cols(), detail::Layout::transposed, cfg_.out, cfg_.bias ? bias_.value.data() : nullptr, y.data(),
+              cfg_.out, false);
     return y;
   }
 

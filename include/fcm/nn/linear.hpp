@@ -4,6 +4,7 @@
 #include "fcm/core/abi.hpp"
 #include "fcm/core/cpu.hpp"
 #include "fcm/core/gemm.hpp"
+#include "fcm/core/matmul.hpp"
 #include "fcm/core/packed_gemm.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
@@ -11,6 +12,7 @@
 #include <algorithm>
 #include <string>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 namespace fcm::inline FCM_ABI {
@@ -44,9 +46,18 @@ class Linear {
   Matrix<T> forward(const Matrix<T>& x, Context* ctx = nullptr) const {
     require_shape("Linear.forward input", x.rows(), x.cols(), -1, cfg_.in);
     Matrix<T> y(x.rows(), cfg_.out);
-    y.noalias() = x * weight_.value.transpose();
-    if (cfg_.bias) y.rowwise() += bias_.value.row(0);
+    using detail::Layout;
+    matmul<T>(x.data(), cfg_.in, Layout::as_is, x.rows(), cfg_.in, weight_.value.data(), cfg_.in, Layout::transposed,
+              cfg_.out, cfg_.bias ? bias_.value.data() : nullptr, y.data(), cfg_.out, false);
     if (ctx) ctx->x = x;
+    return y;
+  }
+
+  // The same, keeping a temporary input as the saved context instead of copying it (a training forward saves
+  // every layer's input: at the flow head's batch 64 the copies were a tenth of the step).
+  Matrix<T> forward(Matrix<T>&& x, Context* ctx = nullptr) const {
+    Matrix<T> y = forward(static_cast<const Matrix<T>&>(x), nullptr);
+    if (ctx) ctx->x = std::move(x);
     return y;
   }
 
@@ -96,10 +107,15 @@ class Linear {
   // dy [N, out] -> dx [N, in]; dW += dy^T x, db += sum_rows dy
   Matrix<T> backward(const Context& ctx, const Matrix<T>& dy) {
     require_shape("Linear.backward gradient", dy.rows(), dy.cols(), ctx.x.rows(), cfg_.out);
-    weight_.grad.noalias() += dy.transpose() * ctx.x;
+    using detail::Layout;
+    const Index n = dy.rows();
+    // dW [out, in] += dy^T [out, n] x [n, in]; dx [n, in] = dy [n, out] W [out, in]
+    matmul<T>(dy.data(), cfg_.out, Layout::transposed, cfg_.out, n, ctx.x.data(), cfg_.in, Layout::as_is, cfg_.in,
+              nullptr, weight_.grad.data(), cfg_.in, true);
     if (cfg_.bias) bias_.grad.row(0) += dy.colwise().sum();
-    Matrix<T> dx(dy.rows(), cfg_.in);
-    dx.noalias() = dy * weight_.value;
+    Matrix<T> dx(n, cfg_.in);
+    matmul<T>(dy.data(), cfg_.out, Layout::as_is, n, cfg_.out, weight_.value.data(), cfg_.in, Layout::as_is, cfg_.in,
+              nullptr, dx.data(), cfg_.in, false);
     return dx;
   }
 

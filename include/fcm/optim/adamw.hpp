@@ -10,6 +10,7 @@
 #pragma once
 
 #include "fcm/core/abi.hpp"
+#include "fcm/core/parallel.hpp"
 #include "fcm/core/parameter.hpp"
 #include "fcm/core/tensor.hpp"
 
@@ -118,13 +119,25 @@ class AdamW {
     const T b1 = static_cast<T>(cfg_.beta1), one_minus_b1 = static_cast<T>(1.0 - cfg_.beta1);
     const T b2 = static_cast<T>(cfg_.beta2), one_minus_b2 = static_cast<T>(1.0 - cfg_.beta2);
     const T eps = static_cast<T>(cfg_.eps);
-    const auto g = p.grad.array();
-    s.exp_avg.array() = s.exp_avg.array() * b1 + g * one_minus_b1;
-    s.exp_avg_sq.array() = s.exp_avg_sq.array() * b2 + (g * one_minus_b2) * g;
-    // torch: p.mul_(decay) first, then addcdiv_(m, denom, value=-step_size) = p + (value * m) / denom.
-    p.value.array() = p.value.array() * decay +
-                      (neg_step_size * s.exp_avg.array()) / (s.exp_avg_sq.array().sqrt() / bias_correction2_sqrt + eps);
+    // Element ranges of a large parameter go to the compute threads (core/parallel.hpp): the update is
+    // elementwise, so the result is the same at any split.
+    using Segment = Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>>;
+    const auto range = [&](Index b, Index e) {
+      const Index n = e - b;
+      const auto g = Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>>(p.grad.data() + b, n);
+      Segment m(s.exp_avg.data() + b, n), v(s.exp_avg_sq.data() + b, n), value(p.value.data() + b, n);
+      m = m * b1 + g * one_minus_b1;
+      v = v * b2 + (g * one_minus_b2) * g;
+      // torch: p.mul_(decay) first, then addcdiv_(m, denom, value=-step_size) = p + (value * m) / denom.
+      value = value * decay + (neg_step_size * m) / (v.sqrt() / bias_correction2_sqrt + eps);
+    };
+    const Index size = p.value.size();
+    if (size >= kParallelSize && compute_threads() > 1)
+      ForkJoin(compute_threads()).split(size, [&](Index b, Index e, int) { range(b, e); });
+    else
+      range(0, size);
   }
+  static constexpr Index kParallelSize = Index(1) << 16;  // smaller parameters: a fork-join costs more
 
   AdamWConfig cfg_;
   std::map<std::string, State> state_;
