@@ -75,6 +75,11 @@ if(FCM_BUILD_TESTS)
   add_test(NAME cli_kernels
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/kernels_test.py --binary $<TARGET_FILE:flowcomotion>)
   set_tests_properties(cli_kernels PROPERTIES TIMEOUT 300)
+  # train --threads N: the same checkpoint bit for bit at any N (packed kernels and Eigen's product).
+  add_test(NAME cli_train_threads
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/train_threads_test.py
+      --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
+  set_tests_properties(cli_train_threads PROPERTIES TIMEOUT 600)
   # A coupling and a solver of one's own: gradient-checked, trained (stages 1 and 3) and sampled through Model.
   add_test(NAME example_custom_component
     COMMAND custom_component --data ${FCM_DATA_DIR} --out ${CMAKE_CURRENT_BINARY_DIR}/custom-component-run --steps 30)

@@ -22,6 +22,7 @@
 #include <malloc.h>
 #endif
 
+#include "fcm/core/matmul.hpp"
 #include "fcm/data/bandai.hpp"
 #include "fcm/data/cache.hpp"
 #include "fcm/data/clip_features.hpp"
@@ -57,6 +58,7 @@ struct TrainArgs {
   std::string config, data, out;
   bool resume = false;
   std::int64_t stop_at = -1;  // --stop-at: the last step of this invocation (-1: the config's optim.steps)
+  int threads = 1;            // --threads: fcm::set_compute_threads (0: every hardware thread)
 };
 
 // The step this invocation stops after: --stop-at (checkpointed there, to continue with --resume), else the end.
@@ -167,7 +169,7 @@ void train_with(const tr::TrainConfig& cfg, const TrainArgs& a, const DS& ds) {
 void keep_freed_memory() {
 #if defined(__GLIBC__)
   mallopt(M_MMAP_THRESHOLD, 32 << 20);  // glibc's maximum on 64-bit: larger blocks still use mmap
-  mallopt(M_TRIM_THRESHOLD, 1 << 30);
+  mallopt(M_TRIM_THRESHOLD, -1);        // never trim: a paper-size step frees GBs at once (bench/bench_train.cpp)
 #endif
 }
 
@@ -310,6 +312,7 @@ void check_components(const tr::TrainConfig& cfg, const TrainArgs& a) {
 
 void run_train(const TrainArgs& a) {
   keep_freed_memory();
+  fcm::set_compute_threads(a.threads);
   const tr::TrainConfig cfg = tr::load_config(a.config);
   check_components(cfg, a);
   const fs::path out = a.out;
@@ -357,6 +360,10 @@ void add_train(CLI::App& app) {
   cmd->add_option("--stop-at", a->stop_at,
                   "stop after this step with a checkpoint (the schedule stays the config's); continue later with --resume")
       ->check(CLI::PositiveNumber);
+  cmd->add_option("--threads", a->threads,
+                  "threads of the matrix products (default 1; 0: every hardware thread); the result is the same "
+                  "bit for bit at any count")
+      ->check(CLI::Range(0, 1024));
   cmd->callback([a] { run_train(*a); });
 }
 
