@@ -11,3 +11,4 @@ endfunction()
 fcm_add_benchmark(fcm_bench bench_layers.cpp)       # every layer at the paper's shapes + the GEMM baseline
 fcm_add_benchmark(fcm_bench_repr bench_repr.cpp)    # encoder / decoder forward and backward
 fcm_add_benchmark(fcm_bench_flow bench_flow.cpp)    # flow head: one velocity evaluation, a 40-step CFG sample
+fcm_add_benchmark(fcm_bench_train bench_train.cpp)  # training steps: the flow head at batch 64

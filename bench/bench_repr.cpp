@@ -161,3 +161,102 @@ void BM_QuantizerCodebookUpdate(benchmark::State& state) {
 BENCHMARK(BM_QuantizerCodebookUpdate)->Unit(benchmark::kMicrosecond);
 
 }  // namespace
+
+// ------------------------------------------------------------------------------------------------------------
+// One paper-size stage-1 training step (issue 16, target 3(b)), what train::Trainer::train_step does minus
+// fetching the batch and logging: zero_grad, Autoencoder<HybridRepr>::forward_backward with the stage-1
+// KinematicLoss (rec + 0.5 FK), commit 0.01 and KL 1e-4 (and, with the argument 1, multi-view distillation at
+// its peak weight 0.02), the global-norm check and clip at 1, the warmup-cosine lr, AdamW, then the EMA
+// codebook step and (with distillation) the teacher's EMA step. The sizes are run::TrainConfig's defaults,
+// the paper's where it gives them: d 256, 6 layers, 4 heads, MLP 1024, dropout 0.1, token 64 + latent 192,
+// 1024 codes, scales {8, 4, 2, 1}. The paper gives no VAE batch size; data.batch_size's default 64 (MoMask's)
+// is used, every sample a full 196-frame crop (HumanML3D's max_motion_length), so 12544 frames per step.
+// bench/compare_vae_train_torch.py runs the same step in PyTorch in the same run.
+#include <fcm/core/cpu.hpp>
+#include <fcm/core/parallel.hpp>
+#include <fcm/train/autoencoder.hpp>
+#include <fcm/train/trainer.hpp>
+
+#if defined(__GLIBC__)
+#include <malloc.h>
+#endif
+
+namespace {
+
+constexpr Index kStepBatch = 64;
+
+// A step allocates ~1 GB of contexts and frees it at the end: with glibc's defaults that memory would go back
+// to the OS every step and be page-faulted in again (examples/cli/train.cpp does the same for its process).
+void keep_freed_memory() {
+#if defined(__GLIBC__)
+  static const bool once = [] {
+    mallopt(M_MMAP_THRESHOLD, 32 << 20);
+    mallopt(M_TRIM_THRESHOLD, -1);
+    return true;
+  }();
+  (void)once;
+#endif
+}
+
+// A synthetic normaliser (mean 0, std 0.1): denormalised features of a few cm / rad per frame, so the FK
+// term's recovered joints stay in a plausible range. The cost of a step does not depend on the values.
+fcm::motion::Normalizer synthetic_normalizer() {
+  return fcm::motion::Normalizer(fcm::RowVector<double>::Zero(263), fcm::RowVector<double>::Constant(263, 0.1));
+}
+
+// Args: 1 with multi-view distillation (the step at the schedule's hold phase, lambda_dis = 0.02), 0 without;
+// compute threads (set_compute_threads: the matrix products and attention).
+void BM_VaeStage1Step(benchmark::State& state) {
+  keep_freed_memory();
+  fcm::set_compute_threads(static_cast<int>(state.range(1)));
+  using R = fcm::HybridRepr<float>;
+  namespace train = fcm::train;
+  const bool with_distill = state.range(0) != 0;
+  train::TrainConfig cfg;  // the paper's defaults (run/config.hpp)
+  if (!with_distill) cfg.loss.distill = 0.0;
+  train::Autoencoder<R> model(cfg.model);
+  fcm::initialize<float>(model, 1);
+  model.set_stage(1);
+  std::unique_ptr<train::Distiller<float>> distill;
+  if (with_distill) {  // as Trainer's constructor builds it
+    auto& mu_head = model.representation().latent().mu_head();
+    distill = std::make_unique<train::Distiller<float>>(model.encoder().config(), mu_head.config().out, cfg.distill,
+                                                        cfg.loss.distill, cfg.optim.steps);
+    fcm::initialize<float>(*distill, 3);
+    distill->start_teacher_from(model.encoder(), mu_head);
+  }
+  train::TrainedModules<train::Autoencoder<R>, train::Distiller<float>> trained{model, distill.get()};
+  const fcm::KinematicLoss<float> kin(cfg.loss.stage1, synthetic_normalizer());
+  fcm::AdamW<float> adamw(fcm::AdamWConfig{cfg.optim.lr, cfg.optim.beta1, cfg.optim.beta2, cfg.optim.eps,
+                                           cfg.optim.weight_decay});
+  const fcm::WarmupCosineConfig schedule{cfg.optim.lr, cfg.optim.min_lr, cfg.optim.warmup_steps, cfg.optim.steps};
+  const Padding pad = Padding::full(kStepBatch, kFrames);
+  const Matrix<float> x = random_input(pad.rows(), 263, 11);  // normalised features ~ N(0, 1)
+  // A step inside the distillation schedule's hold phase, so lambda_dis is at its peak and the views run.
+  std::int64_t s = cfg.distill.warmup_steps;
+  double last_loss = 0;
+  auto step = [&] {
+    fcm::Rng rng(1000 + static_cast<std::uint64_t>(s));
+    fcm::zero_grad<float>(trained);
+    train::Autoencoder<R>::Context ctx;
+    const train::StepLosses l = model.forward_backward(x, pad, kin, cfg.loss, &rng, ctx, distill.get(), s);
+    const double norm = fcm::grad_norm<float>(trained);
+    if (!std::isfinite(l.total) || !std::isfinite(norm)) throw std::runtime_error("BM_VaeStage1Step: non-finite");
+    fcm::clip_grad_norm_given<float>(trained, cfg.optim.clip, norm);
+    adamw.set_lr(fcm::warmup_cosine_lr(schedule, s));
+    adamw.step(trained);
+    model.update_codebook(ctx, rng);
+    if (distill) distill->update_teacher(model.encoder(), model.representation().latent().mu_head(), s);
+    last_loss = l.total;
+    ++s;
+  };
+  step();  // warm-up: the codebook is filled from the first batch, AdamW allocates its moments
+  for (auto _ : state) step();
+  state.SetItemsProcessed(state.iterations() * pad.valid_rows());
+  state.counters["loss"] = last_loss;
+  state.SetLabel(std::string(with_distill ? "with distillation, " : "without distillation, ") +
+                 std::to_string(state.range(1)) + " compute thread(s), " + fcm::kernel_name(fcm::gemm_kernel()));
+}
+BENCHMARK(BM_VaeStage1Step)->ArgsProduct({{0, 1}, {1, 2}})->Unit(benchmark::kMillisecond)->UseRealTime();
+
+}  // namespace
