@@ -11,16 +11,13 @@
 #include <fcm/flow/solver.hpp>
 #include <fcm/flow/transformer.hpp>
 
-#if defined(__GLIBC__)
-#include <malloc.h>
-#endif
-
 #include <string>
 #include <vector>
 
 using fcm::Index;
 using fcm::Matrix;
 using fcm::Padding;
+using fcm::bench::keep_freed_memory;
 using fcm::bench::random_input;
 using fcm::bench::set_flops;
 
@@ -42,19 +39,6 @@ void randomize(Model& model) {
   model.visit_parameters([&](const std::string&, fcm::Parameter<float>& p) {
     for (Index i = 0; i < p.value.size(); ++i) p.value.data()[i] = static_cast<float>(0.05 * rng.normal());
   });
-}
-
-// glibc would hand the freed per-call buffers back to the OS and fault them in again on the next call
-// (examples/cli/train.cpp does the same for its own process).
-void keep_freed_memory() {
-#if defined(__GLIBC__)
-  static const bool once = [] {
-    mallopt(M_MMAP_THRESHOLD, 32 << 20);
-    mallopt(M_TRIM_THRESHOLD, 1 << 30);
-    return true;
-  }();
-  (void)once;
-#endif
 }
 
 // The kernel argument of the benchmarks below: 0 the process's choice (gemm_kernel(): the CPU and FCM_ISA),

@@ -9,12 +9,17 @@
 // (a trainer can do the same with mallopt).
 #include "bench_common.hpp"
 
+#include <fcm/core/cpu.hpp>
+#include <fcm/core/parallel.hpp>
 #include <fcm/repr/quantizer.hpp>
 #include <fcm/repr/vae.hpp>
+#include <fcm/train/autoencoder.hpp>
+#include <fcm/train/trainer.hpp>
 
 using fcm::Index;
 using fcm::Matrix;
 using fcm::Padding;
+using fcm::bench::keep_freed_memory;
 using fcm::bench::random_input;
 
 namespace {
@@ -172,31 +177,10 @@ BENCHMARK(BM_QuantizerCodebookUpdate)->Unit(benchmark::kMicrosecond);
 // 1024 codes, scales {8, 4, 2, 1}. The paper gives no VAE batch size; data.batch_size's default 64 (MoMask's)
 // is used, every sample a full 196-frame crop (HumanML3D's max_motion_length), so 12544 frames per step.
 // bench/compare_vae_train_torch.py runs the same step in PyTorch in the same run.
-#include <fcm/core/cpu.hpp>
-#include <fcm/core/parallel.hpp>
-#include <fcm/train/autoencoder.hpp>
-#include <fcm/train/trainer.hpp>
-
-#if defined(__GLIBC__)
-#include <malloc.h>
-#endif
 
 namespace {
 
 constexpr Index kStepBatch = 64;
-
-// A step allocates ~1 GB of contexts and frees it at the end: with glibc's defaults that memory would go back
-// to the OS every step and be page-faulted in again (examples/cli/train.cpp does the same for its process).
-void keep_freed_memory() {
-#if defined(__GLIBC__)
-  static const bool once = [] {
-    mallopt(M_MMAP_THRESHOLD, 32 << 20);
-    mallopt(M_TRIM_THRESHOLD, -1);
-    return true;
-  }();
-  (void)once;
-#endif
-}
 
 // A synthetic normaliser (mean 0, std 0.1): denormalised features of a few cm / rad per frame, so the FK
 // term's recovered joints stay in a plausible range. The cost of a step does not depend on the values.

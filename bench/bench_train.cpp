@@ -16,37 +16,19 @@
 #include <fcm/flow/transformer.hpp>
 #include <fcm/optim/adamw.hpp>
 
-#if defined(__GLIBC__)
-#include <malloc.h>
-#endif
-
 #include <string>
 #include <type_traits>
 
 using fcm::Index;
 using fcm::Matrix;
 using fcm::Padding;
+using fcm::bench::keep_freed_memory;
 using fcm::bench::random_input;
 using fcm::bench::set_flops;
 
 namespace {
 
 constexpr Index kBatch = 64, kFrames = 49, kTokens = 32;
-
-// A step allocates its contexts afresh (a few GB at this size); glibc would return them to the OS and fault
-// them in again every step, which cost a fifth of the step in the kernel's page-fault path. So every block
-// comes from the heap (32 MB: glibc's largest mmap threshold on 64-bit) and the heap is never trimmed
-// (examples/cli/train.cpp does the same for its own process).
-void keep_freed_memory() {
-#if defined(__GLIBC__)
-  static const bool once = [] {
-    mallopt(M_MMAP_THRESHOLD, 32 << 20);
-    mallopt(M_TRIM_THRESHOLD, -1);
-    return true;
-  }();
-  (void)once;
-#endif
-}
 
 // Multiply-adds x 2 of the step's products: forward, and backward's two products per product (dx and dW).
 // Attention's per-head products count too; elementwise work does not.
