@@ -16,6 +16,8 @@
 #include <fcm/flow/flow_matching.hpp>
 #include <fcm/flow/solver.hpp>
 #include <fcm/flow/transformer.hpp>
+#include <fcm/nn/attention.hpp>
+#include <fcm/optim/adamw.hpp>
 
 #include <catch2/catch.hpp>
 
@@ -233,6 +235,43 @@ TEST_CASE("matmul equals the double product in every layout, kernel and shape, b
                 }
               }
   CHECK_THROWS_AS(fcm::set_compute_threads(-1), fcm::ConfigError);
+}
+
+TEST_CASE("attention and AdamW give the same bits at any compute thread count", "[flow][perf][kernel][parallel]") {
+  // Attention splits its samples, AdamW the elements of a large parameter (core/parallel.hpp); padded samples
+  // and a sample without keys sit between full ones, so a split that mixed samples would show.
+  fcm::AttentionConfig ac;
+  ac.dim = 64;
+  ac.heads = 4;
+  ac.qk_norm = true;
+  const Padding pad(9, {9, 4, 0, 9, 7});
+  const Matrix<float> x = random<float>(pad.rows(), 64, 50), dy = random<float>(pad.rows(), 64, 51);
+  std::optional<Matrix<float>> y1, dx1, dw1, w1;
+  for (int threads : {1, 2, 3}) {
+    fcm::set_compute_threads(threads);
+    fcm::MultiHeadAttention<float> attn(ac);
+    randomize<float>(attn, 52);
+    fcm::MultiHeadAttention<float>::Context ctx;
+    const Matrix<float> y = attn.forward_self(x, pad, &ctx);
+    const Matrix<float> dx = attn.backward(ctx, dy).dx;
+    const Matrix<float> dw = attn.q_proj().weight().grad;
+    fcm::Linear<float> big(512, 256);  // 131k weights: over AdamW's split threshold
+    randomize<float>(big, 53);
+    big.weight().grad = random<float>(256, 512, 54);
+    fcm::AdamW<float> opt;
+    opt.step(big);
+    opt.step(big);
+    fcm::set_compute_threads(1);
+    INFO("threads " << threads);
+    if (!y1) {
+      y1 = y, dx1 = dx, dw1 = dw, w1 = big.weight().value;
+      continue;
+    }
+    CHECK((y - *y1).cwiseAbs().maxCoeff() == 0);
+    CHECK((dx - *dx1).cwiseAbs().maxCoeff() == 0);
+    CHECK((dw - *dw1).cwiseAbs().maxCoeff() == 0);
+    CHECK((big.weight().value - *w1).cwiseAbs().maxCoeff() == 0);
+  }
 }
 
 TEST_CASE("a split inside a split runs on the calling thread instead of waiting for itself", "[parallel]") {
