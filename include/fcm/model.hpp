@@ -180,7 +180,9 @@ class Model {
   static Model load(const std::filesystem::path& dir) {
     run::require_directory(dir);
     run::verify_run_checksums(dir);
-    const auto [recorded, cfg] = run::load_configs(dir);
+    // Named references, not a structured binding: the lambdas below capture them (clang < 16 cannot capture a binding).
+    const run::RunConfigs configs = run::load_configs(dir);
+    const run::TrainConfig &recorded = configs.recorded, &cfg = configs.stage3;
     const std::string repr_name(run::name_of<R>()), block_name(run::name_of<Block>()),
         objective_name(run::name_of<Generator>());
     if (recorded.representation != repr_name)
@@ -475,38 +477,17 @@ class AnyModel {
   }
 
   // solver: one of kSolverNames (flow/solver.hpp), or "" for the run's flow.solver; a diffusion head
-  // takes no solver (its sampler is the run's flow.diffusion.sampler).
+  // takes no solver (its sampler is the run's flow.diffusion.sampler). Representations: the run::TypeList of
+  // representations to pick from, by default every one the library has (with BuiltinBlocks x the solvers and
+  // diffusion: 48 model types). A template so that a program including this header without calling load()
+  // does not instantiate them (they cost a consumer's build seconds even unused).
+  template <class Representations = run::BuiltinRepresentations<float>>
   static AnyModel load(const std::filesystem::path& dir, const std::string& solver = "") {
     if (!solver.empty()) visit_solver<float>(solver, [](auto) {});  // a bad name is reported before any file
-    const auto [recorded, s3] = run::load_configs(dir);
-    AnyModel out;
-    const std::string& objective = s3.flow.objective;
-    if (objective == run::name_of<Diffusion<float>>()) {
-      if (!solver.empty())
-        throw ConfigError("model directory '" + dir.string() + "': solver '" + solver + "' given, but its head was "
-                          "trained for diffusion, which samples with flow.diffusion.sampler ('" +
-                          run::to_string(s3.flow.diffusion.sampler) + "'), not an ODE solver");
-      out.solver_ = run::to_string(s3.flow.diffusion.sampler);
-    } else if (objective == run::name_of<FlowMatching<Euler<float>>>()) {
-      out.solver_ = solver.empty() ? s3.flow.solver : solver;
-    } else {
-      throw ConfigError("model directory '" + dir.string() + "': stage3/config.json records flow.objective '" +
-                        objective + "', not one this program was built with (expected " +
-                        choices_text(run::kObjectiveNames) + ")");
-    }
-    out.impl_ = run::visit_representation<float>(recorded.representation, [&](auto repr) {
-      return run::visit_block<float>(s3.flow.block, [&](auto block) -> std::unique_ptr<Concept> {
-        using R = typename decltype(repr)::type;
-        using B = typename decltype(block)::type;
-        if (objective == run::name_of<Diffusion<float>>())
-          return std::make_unique<Impl<Model<R, B, Diffusion<float>>>>(Model<R, B, Diffusion<float>>::load(dir));
-        return visit_solver<float>(out.solver_, [&](auto solver_type) -> std::unique_ptr<Concept> {
-          using M = Model<R, B, FlowMatching<typename decltype(solver_type)::type>>;
-          return std::make_unique<Impl<M>>(M::load(dir));
-        });
-      });
+    const run::RunConfigs configs = run::load_configs(dir);
+    return run::visit_named<Representations>(configs.recorded.representation, "representation", [&](auto repr) {
+      return load_representation<typename decltype(repr)::type>(dir, solver, configs);
     });
-    return out;
   }
 
   Generated generate(const std::string& text, Index frames, std::uint64_t seed, const Options& opt = {}) const {
@@ -569,6 +550,38 @@ class AnyModel {
     std::optional<text::WordCoverage> coverage(std::string_view c) const override { return model.coverage(c); }
     M model;
   };
+
+  // load() once the representation is known: R's 12 model types (every block, every solver and diffusion).
+  template <class R>
+  static AnyModel load_representation(const std::filesystem::path& dir, const std::string& solver,
+                                      const run::RunConfigs& configs) {
+    const run::TrainConfig& s3 = configs.stage3;
+    AnyModel out;
+    const std::string& objective = s3.flow.objective;
+    if (objective == run::name_of<Diffusion<float>>()) {
+      if (!solver.empty())
+        throw ConfigError("model directory '" + dir.string() + "': solver '" + solver + "' given, but its head was "
+                          "trained for diffusion, which samples with flow.diffusion.sampler ('" +
+                          run::to_string(s3.flow.diffusion.sampler) + "'), not an ODE solver");
+      out.solver_ = run::to_string(s3.flow.diffusion.sampler);
+    } else if (objective == run::name_of<FlowMatching<Euler<float>>>()) {
+      out.solver_ = solver.empty() ? s3.flow.solver : solver;
+    } else {
+      throw ConfigError("model directory '" + dir.string() + "': stage3/config.json records flow.objective '" +
+                        objective + "', not one this program was built with (expected " +
+                        choices_text(run::kObjectiveNames) + ")");
+    }
+    out.impl_ = run::visit_block<float>(s3.flow.block, [&](auto block) -> std::unique_ptr<Concept> {
+      using B = typename decltype(block)::type;
+      if (objective == run::name_of<Diffusion<float>>())
+        return std::make_unique<Impl<Model<R, B, Diffusion<float>>>>(Model<R, B, Diffusion<float>>::load(dir));
+      return visit_solver<float>(out.solver_, [&](auto solver_type) -> std::unique_ptr<Concept> {
+        using M = Model<R, B, FlowMatching<typename decltype(solver_type)::type>>;
+        return std::make_unique<Impl<M>>(M::load(dir));
+      });
+    });
+    return out;
+  }
 
   std::string solver_;
   std::unique_ptr<Concept> impl_;
