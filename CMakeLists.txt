@@ -11,6 +11,7 @@ option(FCM_NATIVE "Optimise for this machine (-O3 -march=native) and use OpenMP"
 option(FCM_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
 option(FCM_SANITIZE_THREAD "Build with ThreadSanitizer (the threaded tests: the `tsan` preset)" OFF)
 option(FCM_FUZZ "Build the libFuzzer harnesses of tests/fuzz (clang)" OFF)
+option(FCM_TOOL_GENERATE_ONLY "Build flowcomotion with generate, convert and view only (scripts/demo.sh)" OFF)
 
 if(PROJECT_IS_TOP_LEVEL AND NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)

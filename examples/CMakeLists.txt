@@ -3,18 +3,34 @@
 # the two library examples, and their end-to-end tests.
 find_package(CLI11 2.1 REQUIRED CONFIG)
 
-# One source file per command (cli/main.cpp lists them); what they share is in cli/common.{hpp,cpp}.
-add_executable(flowcomotion cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
-  cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp cli/prepare_dataset.cpp cli/evaluation.cpp
-  cli/variant_configs.cpp)
-target_link_libraries(flowcomotion PRIVATE fcm::fcm fcm_build_flags CLI11::CLI11)
+# One source file per command (cli/main.cpp lists them); what they share is in cli/common.{hpp,cpp}; the 48
+# model types generate, check-prompts and evaluate-generation load in cli/load_model.cpp.
+set(fcm_tool_first_motion cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/generate.cpp cli/load_model.cpp)
+set(fcm_tool_other_commands cli/train.cpp cli/reconstruct.cpp cli/evaluate.cpp cli/check_prompts.cpp
+  cli/prepare_dataset.cpp cli/evaluation.cpp cli/variant_configs.cpp)
 # Compiled as two unity translation units, one per core: each command file alone re-parses CLI11, Eigen and
 # most of fcm, which made ten separate files cost ~4x the compile time of one. The files stay separate to read.
+# The groups balance the measured compile times (docs/benchmarks.md, "Time to the first motion").
+if(FCM_TOOL_GENERATE_ONLY)
+  if(FCM_BUILD_TESTS)
+    message(FATAL_ERROR "FCM_TOOL_GENERATE_ONLY=ON builds flowcomotion without the commands the tests run: "
+                        "configure with -DFCM_TOOL_GENERATE_ONLY=OFF (the default preset does) or -DFCM_BUILD_TESTS=OFF")
+  endif()
+  add_executable(flowcomotion ${fcm_tool_first_motion})
+  target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_GENERATE_ONLY)
+  # ~35 s of commands beside ~65 s of model types.
+  set_source_files_properties(cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/generate.cpp
+    PROPERTIES UNITY_GROUP tool_a)
+  set_source_files_properties(cli/load_model.cpp PROPERTIES UNITY_GROUP tool_b)
+else()
+  add_executable(flowcomotion ${fcm_tool_first_motion} ${fcm_tool_other_commands})
+  set_source_files_properties(cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
+    cli/evaluation.cpp PROPERTIES UNITY_GROUP tool_a)
+  set_source_files_properties(cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/load_model.cpp
+    cli/check_prompts.cpp cli/prepare_dataset.cpp cli/variant_configs.cpp PROPERTIES UNITY_GROUP tool_b)
+endif()
+target_link_libraries(flowcomotion PRIVATE fcm::fcm fcm_build_flags CLI11::CLI11)
 set_target_properties(flowcomotion PROPERTIES UNITY_BUILD ON UNITY_BUILD_MODE GROUP)
-set_source_files_properties(cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
-  cli/evaluation.cpp PROPERTIES UNITY_GROUP tool_a)
-set_source_files_properties(cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/check_prompts.cpp
-  cli/prepare_dataset.cpp cli/variant_configs.cpp PROPERTIES UNITY_GROUP tool_b)
 target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_VERSION="${PROJECT_VERSION}"
   FCM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/flowcomotion-small")
 install(TARGETS flowcomotion RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

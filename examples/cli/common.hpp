@@ -1,8 +1,8 @@
 // What the flowcomotion commands share, declared once: the usage error main turns into exit status 2, the
 // output checks, the motion readers and writers, the options several commands take, and the run directory's
-// files. Definitions are in common.cpp, except load_model (generate.cpp, the one file that instantiates
-// every model type) and load_reconstructor (reconstruct.cpp). Each command is one .cpp that registers itself
-// with add_<command>(app); main.cpp lists them.
+// files. Definitions are in common.cpp, except load_model and set_precision (load_model.cpp, the one file that
+// instantiates every model type) and load_reconstructor (reconstruct.cpp).
+// Each command is one .cpp that registers itself with add_<command>(app); main.cpp lists them.
 //
 // The types below that are only named (AnyModel, Normalizer, run::TrainConfig, ClipReconstruction) are declared,
 // not included, so that a command pays to compile only the library headers it uses itself.

@@ -42,39 +42,6 @@
 
 namespace fcm_cli {
 
-void set_precision(fcm::AnyModel& model, const std::string& precision) {
-  try {
-    model.set_precision(fcm::parse_precision(precision, "--precision"));
-  } catch (const fcm::ConfigError& e) {
-    throw UsageError("--precision " + precision + ": " + e.what());
-  }
-}
-
-// The one definition, so that only this file instantiates every model type fcm::AnyModel can load.
-fcm::AnyModel load_model(const std::string& dir, const std::string& solver) {
-  // A model directory that does not exist is a usage error; one that exists but is broken is bad data.
-  std::error_code ec;
-  if (!fs::is_directory(dir, ec))
-    throw UsageError("--model " + dir + ": not a directory (a run directory written by flowcomotion train)");
-  // --solver chooses among ODE solvers: a head trained for another objective samples with its own sampler.
-  if (!solver.empty()) {
-    std::string objective;
-    try {
-      objective = fcm::run::load_configs(dir).stage3.flow.objective;
-    } catch (const fcm::Error&) {
-      // a broken directory is reported by AnyModel::load below, by the file at fault
-    }
-    if (!objective.empty() && objective != fcm::run::name_of<fcm::FlowMatching<fcm::Euler<float>>>())
-      throw UsageError("--solver " + solver + ": the model in " + dir + " was trained for " + objective +
-                       ", which samples with its own sampler (stage3/config.json flow.diffusion.sampler), not an ODE solver");
-  }
-  try {
-    return fcm::AnyModel::load(dir, solver);
-  } catch (const fcm::IoError& e) {
-    throw fcm::FormatError(std::string("--model: ") + e.what());  // a file of the run is missing: bad data
-  }
-}
-
 namespace {
 
 // FILE with "_k" before its extension.

@@ -11,6 +11,9 @@
 //   evaluate-generation evaluation.cpp FID, R-precision, MM-Dist, Diversity, MModality of generated motions
 // What they share (motion inputs and outputs, options, run directories) is declared in common.hpp.
 //
+// A build configured with -DFCM_TOOL_GENERATE_ONLY=ON (scripts/demo.sh) has convert, view and generate only: it
+// compiles in about a third of the time (docs/benchmarks.md, "Time to the first motion").
+//
 // Exit status: 0 success; 1 bad input data or a file that cannot be read or written; 2 bad usage (unknown
 // option or value, missing argument, an option that does not apply to the input). Every failure prints
 // exactly one line, "flowcomotion: error: ...", on stderr. Every output is written atomically (a temporary
@@ -23,6 +26,7 @@
 #include <exception>
 #include <iostream>
 #include <new>
+#include <string_view>
 
 #ifndef FCM_TOOL_VERSION
 #define FCM_TOOL_VERSION "0.1.0"
@@ -36,6 +40,12 @@ void add_evaluate_generation(CLI::App& app);  // evaluation.cpp
 }  // namespace fcm_cli
 
 namespace {
+
+#ifdef FCM_TOOL_GENERATE_ONLY
+// The commands a generate-only build leaves out, to name them when asked for.
+constexpr const char* kLeftOutCommands[] = {"train", "reconstruct", "evaluate", "check-prompts", "prepare-dataset",
+                                            "train-evaluator", "evaluate-generation", "variants"};
+#endif
 
 // One line, whatever the message holds.
 std::string one_line(std::string s) {
@@ -65,10 +75,13 @@ int main(int argc, char** argv) {
       "Inputs: IN.bvh (needs --skeleton), IN.npy of shape (T, 22, 3) (SMPL-22 joints, metres, Y up, 20 fps) or\n"
       "(T, 263) (HumanML3D features). Exit status: 0 ok, 1 bad data or I/O, 2 bad usage. Outputs are written\n"
       "atomically: on failure nothing is created and an existing OUT is left as it was.");
-  for (void (*add)(CLI::App&) : {fcm_cli::add_convert, fcm_cli::add_view, fcm_cli::add_train, fcm_cli::add_reconstruct,
-                                 fcm_cli::add_evaluate, fcm_cli::add_generate, fcm_cli::add_check_prompts,
-                                 fcm_cli::add_prepare_dataset, fcm_cli::add_train_evaluator,
-                                 fcm_cli::add_evaluate_generation, fcm_cli::add_variants})
+  for (void (*add)(CLI::App&) : {fcm_cli::add_convert, fcm_cli::add_view, fcm_cli::add_generate,
+#ifndef FCM_TOOL_GENERATE_ONLY
+                                 fcm_cli::add_train, fcm_cli::add_reconstruct, fcm_cli::add_evaluate,
+                                 fcm_cli::add_check_prompts, fcm_cli::add_prepare_dataset, fcm_cli::add_train_evaluator,
+                                 fcm_cli::add_evaluate_generation, fcm_cli::add_variants
+#endif
+       })
     add(app);
   const std::vector<CLI::App*> commands = app.get_subcommands([](CLI::App*) { return true; });
 
@@ -77,6 +90,14 @@ int main(int argc, char** argv) {
     return std::any_of(commands.begin(), commands.end(), [&](const CLI::App* c) { return c->get_name() == word; });
   };
   if (argc > 1 && argv[1][0] != '-' && !is_command(argv[1])) {
+#ifdef FCM_TOOL_GENERATE_ONLY
+    for (const char* left_out : kLeftOutCommands)
+      if (std::string_view(argv[1]) == left_out)
+        return fail("command '" + std::string(argv[1]) + "' is not in this build of flowcomotion, which has generate, "
+                    "convert and view only (configured with -DFCM_TOOL_GENERATE_ONLY=ON, as scripts/demo.sh does); "
+                    "for every command: cmake --preset default && cmake --build --preset default --target flowcomotion",
+                    2);
+#endif
     std::string names;
     for (size_t i = 0; i < commands.size(); ++i)
       names += (i == 0 ? "" : i + 1 == commands.size() ? " or " : ", ") + commands[i]->get_name();
