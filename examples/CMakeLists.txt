@@ -3,7 +3,7 @@
 # the two library examples, and their end-to-end tests.
 find_package(CLI11 2.1 REQUIRED CONFIG)
 
-# One source file per command (cli/main.cpp lists them); what they share is in cli/common.{hpp,cpp}; the 48
+# One source file per command (cli/main.cpp lists them); what they share is in cli/common.{hpp,cpp}; the 40
 # model types generate, check-prompts and evaluate-generation load in cli/load_model.cpp.
 set(fcm_tool_first_motion cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/generate.cpp cli/load_model.cpp)
 set(fcm_tool_other_commands cli/train.cpp cli/reconstruct.cpp cli/evaluate.cpp cli/check_prompts.cpp
@@ -18,7 +18,7 @@ if(FCM_TOOL_GENERATE_ONLY)
   endif()
   add_executable(flowcomotion ${fcm_tool_first_motion})
   target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_GENERATE_ONLY)
-  # ~35 s of commands beside ~65 s of model types.
+  # ~30 s of commands beside ~75 s of model types (one core each, -O3).
   set_source_files_properties(cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/generate.cpp
     PROPERTIES UNITY_GROUP tool_a)
   set_source_files_properties(cli/load_model.cpp PROPERTIES UNITY_GROUP tool_b)
@@ -96,6 +96,10 @@ if(FCM_BUILD_TESTS)
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/train_threads_test.py
       --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
   set_tests_properties(cli_train_threads PROPERTIES TIMEOUT 600)
+  # The README's main job: scripts/demo.sh on a copy of the project (its own generate-only build), BVH and HTML out.
+  add_test(NAME demo_first_motion
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/demo_test.py --source ${PROJECT_SOURCE_DIR})
+  set_tests_properties(demo_first_motion PROPERTIES TIMEOUT 900)
   # A coupling and a solver of one's own: gradient-checked, trained (stages 1 and 3) and sampled through Model.
   add_test(NAME example_custom_component
     COMMAND custom_component --data ${FCM_DATA_DIR} --out ${CMAKE_CURRENT_BINARY_DIR}/custom-component-run --steps 30)

@@ -1,5 +1,5 @@
 // The model of a run directory, for generate, check-prompts and evaluate-generation. Loading picks one of the
-// 48 model types fcm::AnyModel knows, so this is the one file that instantiates them all: about two thirds of
+// 40 model types fcm::AnyModel knows, so this is the one file that instantiates them all: about two thirds of
 // what generating costs to compile, in a translation unit of its own so that it builds beside the commands'
 // (examples/CMakeLists.txt). Splitting it further (one representation per file) was measured slower on two
 // cores: the flow head and the solvers, most of the work, are shared by every representation.

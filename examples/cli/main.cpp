@@ -12,7 +12,7 @@
 // What they share (motion inputs and outputs, options, run directories) is declared in common.hpp.
 //
 // A build configured with -DFCM_TOOL_GENERATE_ONLY=ON (scripts/demo.sh) has convert, view and generate only: it
-// compiles in about a third of the time (docs/benchmarks.md, "Time to the first motion").
+// compiles in half the time of the whole tool (docs/benchmarks.md, "Time to the first motion").
 //
 // Exit status: 0 success; 1 bad input data or a file that cannot be read or written; 2 bad usage (unknown
 // option or value, missing argument, an option that does not apply to the input). Every failure prints

@@ -479,7 +479,7 @@ class AnyModel {
   // solver: one of kSolverNames (flow/solver.hpp), or "" for the run's flow.solver; a diffusion head
   // takes no solver (its sampler is the run's flow.diffusion.sampler). Representations: the run::TypeList of
   // representations to pick from, by default every one the library has (with BuiltinBlocks x the solvers and
-  // diffusion: 48 model types). A template so that a program including this header without calling load()
+  // diffusion: 40 model types). A template so that a program including this header without calling load()
   // does not instantiate them (they cost a consumer's build seconds even unused).
   template <class Representations = run::BuiltinRepresentations<float>>
   static AnyModel load(const std::filesystem::path& dir, const std::string& solver = "") {
@@ -551,7 +551,7 @@ class AnyModel {
     M model;
   };
 
-  // load() once the representation is known: R's 12 model types (every block, every solver and diffusion).
+  // load() once the representation is known: R's 10 model types (every block, every solver and diffusion).
   template <class R>
   static AnyModel load_representation(const std::filesystem::path& dir, const std::string& solver,
                                       const run::RunConfigs& configs) {
