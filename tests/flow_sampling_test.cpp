@@ -515,6 +515,47 @@ TEST_CASE("The same seed gives the same sample and another seed another", "[flow
   CHECK((xa - xb).cwiseAbs().maxCoeff() == 0.0);
 }
 
+TEST_CASE("Known latent rows follow the training path and end exactly known, the others as sampled", "[flow][control]") {
+  Scene sc;
+  GaussianFlowField<double> field;  // row-independent: a row's path depends on that row alone
+  const Matrix<double> z0 = noise_of(sc.pad, sc.dim, 5);
+  fcm::KnownLatent<double> known{random_normal(sc.pad.rows(), sc.dim, 21, 1.0),
+                                 std::vector<std::uint8_t>(static_cast<size_t>(sc.pad.rows()), 0)};
+  // a prefix of sample 0, a gap-and-keyframe pattern in sample 1, nothing in sample 2, all of sample 3
+  for (Index r = 0; r < 10; ++r) known.rows[static_cast<size_t>(r)] = 1;
+  for (Index r : {Index(60 + 5), Index(60 + 6), Index(60 + 30)}) known.rows[static_cast<size_t>(r)] = 1;
+  for (Index r = 180; r < 180 + 30; ++r) known.rows[static_cast<size_t>(r)] = 1;
+  fcm::FlowMatching<fcm::Heun<double>> fm;
+  const Matrix<double> free = fm.sample_from(field, sc.text, sc.text_pad, sc.pad, z0);
+  int steps_seen = 0;
+  bool on_path = true;
+  const Matrix<double> z = fm.sample_known(field, sc.text, sc.text_pad, sc.pad, z0, known, [&](const auto& st) {
+    ++steps_seen;
+    const double t = fm.grid()[st.step];
+    for (Index r = 0; r < z0.rows(); ++r)
+      if (known.rows[static_cast<size_t>(r)] &&
+          (st.state.row(r) - (t * known.value.row(r) + (1 - t) * z0.row(r))).cwiseAbs().maxCoeff() > 1e-12)
+        on_path = false;  // (not ==: a -march=native build may contract the two sides into FMAs differently)
+  });
+  CHECK(steps_seen == fm.steps());
+  CHECK(on_path);
+  for (Index r = 0; r < z.rows(); ++r) {
+    INFO("row " << r);
+    if (known.rows[static_cast<size_t>(r)])
+      CHECK(z.row(r) == known.value.row(r));  // exactly
+    else
+      CHECK(z.row(r) == free.row(r));  // bit for bit: nothing reached the row from the known ones
+  }
+  CHECK(padded_rows_zero(z, sc.pad));
+  // No marks: sample_from's bits.
+  fcm::KnownLatent<double> none{known.value, std::vector<std::uint8_t>(static_cast<size_t>(sc.pad.rows()), 0)};
+  CHECK((fm.sample_known(field, sc.text, sc.text_pad, sc.pad, z0, none) - free).cwiseAbs().maxCoeff() == 0.0);
+  // Shapes are checked, naming both.
+  fcm::KnownLatent<double> bad{Matrix<double>::Zero(3, sc.dim), {1, 0, 1}};
+  CHECK_THROWS_WITH(fm.sample_known(field, sc.text, sc.text_pad, sc.pad, z0, bad),
+                    Contains("known latent must be [240, 3] with one mark per row, got [3, 3] and 3 marks"));
+}
+
 TEST_CASE("Sampling loops keep their buffers after the first step", "[flow][alloc]") {
   for (bool cfg : {true, false}) {
     INFO("cfg " << cfg);

@@ -21,6 +21,7 @@
 #include <array>
 #include <cmath>
 #include <concepts>
+#include <cstdint>
 #include <span>
 #include <string>
 #include <type_traits>
@@ -380,6 +381,14 @@ struct FlowMatchingConfig {
 
 // Solver: a type such as Euler<float> (its Scalar is the model's scalar). sample() reuses the solver's stage
 // buffers across calls, so it is not const: use one generator per thread.
+// Latent rows fixed by known motion (docs/control.md): the rows r with rows[r] != 0 must end at value.row(r)
+// at t = 1; the others are generated. value [B*n, D] is read on the marked rows only.
+template <class T>
+struct KnownLatent {
+  Matrix<T> value;
+  std::vector<std::uint8_t> rows;
+};
+
 template <class S>
 class FlowMatching : public detail::Generator<FlowMatching<S>, typename detail::solver_scalar_or<S, float>::type> {
   static_assert(detail::check_solver<S>());
@@ -435,6 +444,36 @@ class FlowMatching : public detail::Generator<FlowMatching<S>, typename detail::
     return detail::guided_sampling(
         model, text, text_pad, pad, std::move(z), cfg_, std::span<const T>(stage_times()), grid_.steps(),
         solver_buffers(), [&](auto& guided, Matrix<T>& state, int i) { grid_step(solver_, guided, state, grid_, i); },
+        std::forward<OnStep>(on_step));
+  }
+
+  // sample_from with the rows of `known` replaced after every step by their point on the training path
+  // (eq. 5), z_t = t z1 + (1 - t) z0, with z1 the known value and z0 the row's own starting noise: the
+  // network sees, at every t, the known part as it would be on its way to the data, and generates the rest
+  // around it. After the last step (t = 1 exactly) the known rows are exactly known.value. Replacement
+  // rather than guidance by the decoded constraint: it needs no gradient of the network and no extra
+  // evaluation, so it costs what sample_from costs (docs/control.md says what it cannot do).
+  template <class Model, class OnStep = NoProgress>
+  Matrix<T> sample_known(const Model& model, const Matrix<T>& text, const Padding& text_pad, const Padding& pad,
+                         Matrix<T> z, const KnownLatent<T>& known, OnStep&& on_step = {}) {
+    pad.check_rows("FlowMatching::sample_known z0", z.rows());
+    if (known.value.rows() != z.rows() || known.value.cols() != z.cols() ||
+        known.rows.size() != static_cast<size_t>(z.rows()))
+      throw ShapeError("FlowMatching::sample_known: known latent must be " + shape_of(z) + " with one mark per row, got " +
+                       shape_of(known.value) + " and " + std::to_string(known.rows.size()) + " marks");
+    const Matrix<T> noise = z;
+    solver_.reserve(z.rows(), z.cols());
+    const auto replace = [&](Matrix<T>& state, T t) {
+      for (Index r = 0; r < state.rows(); ++r)
+        if (known.rows[static_cast<size_t>(r)]) state.row(r) = t * known.value.row(r) + (T(1) - t) * noise.row(r);
+    };
+    return detail::guided_sampling(
+        model, text, text_pad, pad, std::move(z), cfg_, std::span<const T>(stage_times()), grid_.steps(),
+        solver_buffers(),
+        [&](auto& guided, Matrix<T>& state, int i) {
+          grid_step(solver_, guided, state, grid_, i);
+          replace(state, static_cast<T>(grid_[i + 1]));
+        },
         std::forward<OnStep>(on_step));
   }
 
