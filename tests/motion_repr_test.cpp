@@ -7,6 +7,7 @@
 #include <fcm/motion/quaternion.hpp>
 #include <fcm/motion/recover.hpp>
 #include <fcm/motion/skeleton.hpp>
+#include <fcm/motion/stitch.hpp>
 #include <fcm/testing/gradcheck.hpp>
 
 #include "support/paths.hpp"
@@ -284,6 +285,58 @@ TEST_CASE("Features do not depend on where the clip starts or which way it faces
   const Matrix<double> a = fm::joints_to_features(joints, target), b = fm::joints_to_features(moved, target);
   CHECK(max_abs_diff(a.leftCols(fm::kContactsOffset), b.leftCols(fm::kContactsOffset)) < 1e-10);
   CHECK(a.rightCols(4) == b.rightCols(4));
+}
+
+TEST_CASE("continue_after keeps the given frames and undoes where the generated motion stands and faces", "[motion][control]") {
+  // A real walk-and-turn; "generated" = the same motion turned by 1.1 rad, moved in x and z and put on the
+  // floor of its first P frames at y = 0, as recover_from_ric places a model's motion: joined at frame P - 1
+  // it must be the original again, with nothing left to blend.
+  const Matrix<double> joints = load_rows(golden() / "dataset-2_walk-turn-left_normal_001.joints.npy", {68, 22, 3});
+  const Index P = 30;
+  const double floor = fm::floor_height(joints.topRows(P));
+  const auto q = fm::from_axis_angle<double>({0, 1, 0}, 1.1);
+  Matrix<double> generated(joints.rows(), joints.cols());
+  for (Index t = 0; t < joints.rows(); ++t)
+    for (int j = 0; j < fm::kNumJoints; ++j)
+      generated.row(t).segment(3 * j, 3) =
+          (fm::rotate(q, fm::Vec3<double>(joints.row(t).segment(3 * j, 3).transpose())) + fm::Vec3<double>(2.0, -floor, -0.7))
+              .transpose();
+  CHECK(fm::facing_yaw(generated, 10) - fm::facing_yaw(joints, 10) == Approx(1.1).margin(1e-9));
+  const Matrix<double> given = joints.topRows(P);
+  const Matrix<double> out = fm::continue_after(given, generated, 8);
+  REQUIRE(out.rows() == joints.rows());
+  CHECK(out.topRows(P) == given);  // bit for bit
+  CHECK(max_abs_diff(out, joints) < 1e-9);
+
+  // A pose that differs at the seam: the difference is added at the frames after it, fading out with a
+  // raised cosine over blend_frames frames, and the frames past the blend are the rigidly moved ones.
+  Matrix<double> off = generated;
+  off.rightCols(63).array() += 0.05;  // every joint but the root, 5 cm in x, y and z
+  const Matrix<double> rigid = fm::continue_after(given, generated, 0);
+  const Matrix<double> blended = fm::continue_after(given, off, 8);
+  const Matrix<double> moved = fm::continue_after(given, off, 0);
+  const Matrix<double> d = moved.row(P) - rigid.row(P);  // the 5 cm as placed: the same at every frame
+  CHECK(d.cwiseAbs().maxCoeff() > 0.01);
+  for (Index t = P; t < joints.rows(); ++t) {
+    const Index after = t - (P - 1);
+    const double w = after >= 8 ? 0.0 : 0.5 * (1 + std::cos(std::numbers::pi * static_cast<double>(after) / 8));
+    INFO("frame " << t);
+    CHECK(max_abs_diff(blended.row(t), moved.row(t) - w * d) < 1e-9);
+  }
+  // Past the blend the offset is the generated motion's own (moved rigidly like the rest).
+  CHECK(max_abs_diff(blended.bottomRows(10), moved.bottomRows(10)) < 1e-12);
+  CHECK(max_abs_diff(rigid.bottomRows(10), joints.bottomRows(10)) < 1e-9);
+  // The seam is continuous: the jump in velocity at the first new frame is no larger than the clip's own
+  // largest frame-to-frame change of velocity, plus the share of the 5 cm the cosine lets through at its
+  // first frame, (1 - cos(pi / 8)) / 2 of it.
+  double clip_accel = 0;
+  for (Index t = 1; t + 1 < joints.rows(); ++t)
+    clip_accel = std::max(clip_accel, max_abs_diff(joints.row(t + 1) - joints.row(t), joints.row(t) - joints.row(t - 1)));
+  const double seam_accel = max_abs_diff(blended.row(P) - blended.row(P - 1), blended.row(P - 1) - blended.row(P - 2));
+  CHECK(seam_accel <= clip_accel + 0.05 * 0.5 * (1 - std::cos(std::numbers::pi / 8)) + 1e-9);
+
+  CHECK_THROWS_WITH(fm::continue_after(Matrix<double>::Zero(3, 65), generated), Catch::Contains("joints must be [T, 66]"));
+  CHECK_THROWS_WITH(fm::continue_after(joints, given), Catch::Contains("needs 1 <= given frames <= generated frames, got 68 and 30"));
 }
 
 TEST_CASE("joints_to_features and recover_from_ric reject bad input with a clear message", "[motion]") {

@@ -20,6 +20,7 @@
 #include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
+#include "fcm/motion/facing.hpp"
 #include "fcm/motion/skeleton.hpp"
 
 #include <algorithm>
@@ -66,16 +67,8 @@ inline double wrap(double a) {
 
 }  // namespace prompt_detail
 
-// The facing yaw of frame t (radians, 0 = facing +Z, +pi/2 = facing +X).
-inline double facing_yaw(const Matrix<double>& joints, Index t) {
-  using prompt_detail::x;
-  using prompt_detail::z;
-  // kFaceJoints = (right hip, left hip, right shoulder, left shoulder)
-  const auto [rh, lh, rs, ls] = motion::kFaceJoints;
-  const double ax = (x(joints, t, rh) - x(joints, t, lh)) + (x(joints, t, rs) - x(joints, t, ls));
-  const double az = (z(joints, t, rh) - z(joints, t, lh)) + (z(joints, t, rs) - z(joints, t, ls));
-  return std::atan2(az, -ax);  // forward = (az, 0, -ax): atan2(forward.x, forward.z)
-}
+// The facing yaw of frame t (radians, 0 = facing +Z, +pi/2 = facing +X): motion/facing.hpp.
+using motion::facing_yaw;
 
 // The facing yaw of every frame relative to frame 0 (radians, > 0 = turned left), unwrapped frame by frame
 // so that a turn of more than half a circle keeps its sign. [T]
