@@ -646,3 +646,41 @@ TEST_CASE("prompt suite evaluation scores a generator per attribute", "[eval][pr
   CHECK(r.outcomes[1].seed == 1);
   CHECK_THROWS_AS(eval::evaluate_prompt_suite(real, {{"x", eval::PromptAttribute::Hand, "up", 40}}, opt), fcm::ConfigError);
 }
+
+TEST_CASE("Model continues a real clip: its frames unchanged, the new ones joined on at its last frame", "[model][control]") {
+  const PaperOrbit m = PaperOrbit::load(shared_run().dir);  // window: 96 frames
+  const Matrix<double> walk = load_clip(1, "dataset-1_walk_normal_001").joints;
+  REQUIRE(walk.rows() > 120);
+  for (const Index P : {Index(9), Index(40), walk.rows()}) {  // shortest, inside the window, longer than it
+    INFO("prefix of " << P << " frames");
+    const Matrix<double> prefix = walk.topRows(P);
+    const Generated g = m.continue_motion(prefix, "a person turns left", 30, 3);
+    REQUIRE(g.joints.rows() == P + 30);
+    CHECK(g.frames == P + 30);
+    CHECK(g.joints.topRows(P) == prefix);  // bit for bit
+    CHECK(g.joints.allFinite());
+    // Decoded window: the last min(P, 96 - 30) prefix frames and the 30 new ones.
+    CHECK(g.features.rows() == std::min<Index>(P, 66) + 30);
+    // Joined on: the velocity change into the first new frame (max over joints and axes) is within the clip's
+    // own largest one, even from this tiny model (measured 0.01-0.02 against 0.08 m/frame^2; the bundled
+    // model's: tests/cli/control_test.py).
+    const auto accel = [](const Matrix<double>& j, Index t) {
+      return (j.row(t) - 2 * j.row(t - 1) + j.row(t - 2)).cwiseAbs().maxCoeff();
+    };
+    double clip_accel = 0;
+    for (Index t = 2; t < walk.rows(); ++t) clip_accel = std::max(clip_accel, accel(walk, t));
+    CHECK(accel(g.joints, P) <= clip_accel);
+    // Same call, same bits; another seed, another continuation.
+    CHECK(m.continue_motion(prefix, "a person turns left", 30, 3).joints == g.joints);
+    CHECK((m.continue_motion(prefix, "a person turns left", 30, 4).joints - g.joints).cwiseAbs().maxCoeff() > 1e-4);
+  }
+  CHECK_THROWS_WITH(m.continue_motion(walk.topRows(8), "a person walks", 30, 0),
+                    Catch::Contains("the prefix has 8 frames, at least 9 are needed"));
+  CHECK_THROWS_WITH(m.continue_motion(walk, "a person walks", 88, 0),
+                    Catch::Contains("88 new frames leave no room") && Catch::Contains("at most 87 new frames"));
+  CHECK_THROWS_WITH(m.continue_motion(walk.leftCols(63), "a person walks", 30, 0), Catch::Contains("prefix must be joints [P, 66]"));
+  CHECK_THROWS_WITH(m.continue_motion(walk, "", 30, 0), Catch::Contains("text is empty"));
+  // Through AnyModel, the same bits as the typed model.
+  CHECK(AnyModel::load(shared_run().dir).continue_motion(walk.topRows(40), "a person turns left", 30, 3).joints ==
+        m.continue_motion(walk.topRows(40), "a person turns left", 30, 3).joints);
+}

@@ -52,6 +52,7 @@
 #include "fcm/io/checkpoint.hpp"
 #include "fcm/io/safetensors.hpp"
 #include "fcm/motion/features.hpp"
+#include "fcm/motion/stitch.hpp"
 #include "fcm/repr/concepts.hpp"
 #include "fcm/repr/representation.hpp"
 #include "fcm/repr/vae.hpp"
@@ -109,6 +110,10 @@ struct Generated {
   GenerationTimes seconds;
   std::vector<std::string> unknown_words;  // words of the caption the text encoder read as <unk> (if it reports them)
 };
+
+// The shortest prefix Model::continue_motion takes: 9 joint frames give 8 feature frames, two latent frames, of
+// which the first is held (the one next to the seam is regenerated: the encoder saw the clip's end there).
+inline constexpr Index kMinPrefixFrames = 9;
 
 namespace model_detail {
 
@@ -352,6 +357,113 @@ class Model {
     return out;
   }
 
+  // ---- control (docs/control.md) ------------------------------------------------------------------------
+  // `prefix` joints [P, 66] (SMPL-22, metres, Y up, 20 fps) followed by `frames` new frames that follow
+  // `text`: joints [P + frames, 66] whose rows [0, P) are `prefix` bit for bit. The model sees at most its
+  // window: the last C = min(P, max_frames() - frames) prefix frames (C >= kMinPrefixFrames) are encoded by
+  // the autoencoder and held on the latent path while the rest of the window is generated
+  // (FlowMatching::sample_known); the decoded window is joined onto the prefix at its last frame
+  // (motion::continue_after, over blend_frames frames). Needs a flow-matching head; features of the result
+  // are the decoded window's (C + frames rows: the model's version of the prefix tail, then the new frames).
+  Generated continue_motion(const Matrix<double>& prefix, const std::string& text, Index frames, std::uint64_t seed,
+                            const Options& opt = {}, Index blend_frames = 8) const {
+    using Network = decltype(std::declval<const Head&>().network());
+    if constexpr (!requires(Generator& g, Network net, const Matrix<Scalar>& m, const Padding& p,
+                            const KnownLatent<Scalar>& k) { g.sample_known(net, m, p, p, Matrix<Scalar>(m), k); }) {
+      throw ConfigError("Model::continue_motion: needs a generator that samples with known latent rows "
+                        "(FlowMatching::sample_known); this model samples with " + Traits::name());
+    } else {
+      if (prefix.cols() != motion::kJointsDim)
+        throw ShapeError("Model::continue_motion: prefix must be joints [P, 66], got " + shape_of(prefix));
+      if (detail::first_nonfinite(prefix.data(), prefix.size()) >= 0)
+        throw ConfigError("Model::continue_motion: the prefix has a non-finite joint coordinate");
+      if (frames < 1) throw ConfigError("Model::continue_motion: frames must be >= 1, got " + std::to_string(frames));
+      const Index P = prefix.rows();
+      if (frames > max_frames() - kMinPrefixFrames)
+        throw ConfigError("Model::continue_motion: " + std::to_string(frames) + " new frames leave no room in the "
+                          "model's window of " + std::to_string(max_frames()) + " frames for the " +
+                          std::to_string(kMinPrefixFrames) + " prefix frames it needs to see (at most " +
+                          std::to_string(max_frames() - kMinPrefixFrames) + " new frames per call)");
+      if (P < kMinPrefixFrames)
+        throw ConfigError("Model::continue_motion: the prefix has " + std::to_string(P) + " frames, at least " +
+                          std::to_string(kMinPrefixFrames) + " are needed (" + seconds(kMinPrefixFrames) + " s at 20 fps)");
+      const Index C = std::min(P, max_frames() - frames), W = C + frames;
+      check_request(Request{text, W, seed});
+      check_memory(1, W);
+      const int steps = opt.steps == 0 ? static_cast<int>(cfg_.flow.sample_steps) : opt.steps;
+      if (steps < 1) throw ConfigError("Model::continue_motion: steps must be >= 1, got " + std::to_string(opt.steps));
+      const double scale = opt.cfg_scale.value_or(cfg_.flow.cfg_scale);
+      if (!(std::isfinite(scale) && scale >= 0))
+        throw ConfigError("Model::continue_motion: cfg_scale must be finite and >= 0, got " + std::to_string(scale));
+      Generator gen = Traits::make(cfg_.flow, steps, scale);
+      std::vector<std::string> unknown;
+      if (const auto c = coverage(text)) {
+        if (c->knows_nothing()) throw ConfigError("Model::continue_motion: " + text::no_known_word_message(text, *c));
+        unknown = c->unknown;
+      }
+
+      GenerationTimes times;
+      auto t0 = std::chrono::steady_clock::now();
+      const text::TextFeatures<Scalar> txt = head_->text_encoder().encode({text});
+      times.text = model_detail::seconds_since(t0);
+
+      // The prefix tail as the model's latent: its features with its own first frame as the skeleton (no
+      // retargeting, as `reconstruct` does), normalised, encoded, on the flow's latent scale.
+      t0 = std::chrono::steady_clock::now();
+      const Matrix<double> context = prefix.bottomRows(C);
+      Matrix<double> pose0(motion::kNumJoints, 3);
+      for (int j = 0; j < motion::kNumJoints; ++j) pose0.row(j) = context.row(0).segment(3 * j, 3);
+      Matrix<double> feats = motion::joints_to_features(context, pose0);  // [C - 1, 263]
+      norm_->normalize(feats);
+      const Padding known_frames(C - 1, {C - 1});
+      const Padding known_lat = vae_latent_padding(known_frames);
+      const Matrix<Scalar> z_known =
+          head_->normalize_latent(ae_->encode(feats.template cast<Scalar>(), known_frames), known_lat);
+
+      const Padding window(W, {W});
+      const Padding lat = vae_latent_padding(window);
+      const Index D = head_->latent_dim();
+      Matrix<Scalar> z(lat.rows(), D);
+      Rng rng(seed);
+      for (Index r = 0; r < lat.length(0); ++r)
+        for (Index d = 0; d < D; ++d) z(r, d) = static_cast<Scalar>(rng.normal());
+      zero_padding(z, lat);
+      KnownLatent<Scalar> known{Matrix<Scalar>::Zero(lat.rows(), D), std::vector<std::uint8_t>(static_cast<size_t>(lat.rows()), 0)};
+      const Index held = std::min(known_lat.length(0), lat.length(0)) - 1;
+      for (Index r = 0; r < held; ++r) {
+        known.value.row(r) = z_known.row(r);
+        known.rows[static_cast<size_t>(r)] = 1;
+      }
+      const auto on_step = [&](const SampleStep<Scalar>& st) {
+        if (opt.progress) opt.progress(st.step, st.steps);
+      };
+      z = gen.sample_known(head_->network(), txt.features, txt.pad, lat, std::move(z), known, on_step);
+      times.sampling = model_detail::seconds_since(t0);
+
+      t0 = std::chrono::steady_clock::now();
+      Generated g;
+      g.caption = text;
+      g.frames = P + frames;
+      g.seed = seed;
+      g.unknown_words = std::move(unknown);
+      g.features = ae_->decode(head_->denormalize_latent(z, lat), window).template cast<double>();
+      norm_->denormalize(g.features);
+      if (detail::first_nonfinite(g.features.data(), g.features.size()) >= 0)
+        throw NumericalError("Model::continue_motion: the motion for \"" + text + "\" (seed " + std::to_string(seed) +
+                             ") has a non-finite value (the model's weights or the sampling settings make it overflow)");
+      const Matrix<double> stitched = motion::continue_after(context, motion::recover_from_ric(g.features), blend_frames);
+      g.joints.resize(P + frames, motion::kJointsDim);
+      g.joints.topRows(P) = prefix;
+      g.joints.bottomRows(frames) = stitched.bottomRows(frames);
+      if (detail::first_nonfinite(g.joints.data(), g.joints.size()) >= 0)
+        throw NumericalError("Model::continue_motion: the joints for \"" + text + "\" (seed " + std::to_string(seed) +
+                             ") have a non-finite value");
+      times.decoding = model_detail::seconds_since(t0);
+      g.seconds = times;
+      return g;
+    }
+  }
+
   // The memory generate_batch needs beyond the loaded model for `batch` motions of `frames` frames: per
   // sample, the larger of the sampling phase (one flow block's working set for the guided and unguided rows,
   // and every block's text keys and values) and the decoding phase (the decoder's frame-rate buffers and the
@@ -496,6 +608,11 @@ class AnyModel {
   std::vector<Generated> generate_batch(const std::vector<Request>& requests, const Options& opt = {}) const {
     return impl_->generate_batch(requests, opt);
   }
+  // Model::continue_motion of the loaded model.
+  Generated continue_motion(const Matrix<double>& prefix, const std::string& text, Index frames, std::uint64_t seed,
+                            const Options& opt = {}, Index blend_frames = 8) const {
+    return impl_->continue_motion(prefix, text, frames, seed, opt, blend_frames);
+  }
   Index min_frames() const { return impl_->min_frames(); }
   Index max_frames() const { return impl_->max_frames(); }
   std::uint64_t generation_bytes(Index batch, Index frames) const { return impl_->generation_bytes(batch, frames); }
@@ -515,6 +632,8 @@ class AnyModel {
   struct Concept {
     virtual ~Concept() = default;
     virtual std::vector<Generated> generate_batch(const std::vector<Request>&, const Options&) const = 0;
+    virtual Generated continue_motion(const Matrix<double>&, const std::string&, Index, std::uint64_t, const Options&,
+                                      Index) const = 0;
     virtual Index min_frames() const = 0;
     virtual Index max_frames() const = 0;
     virtual std::uint64_t generation_bytes(Index batch, Index frames) const = 0;
@@ -532,6 +651,10 @@ class AnyModel {
     explicit Impl(M m) : model(std::move(m)) {}
     std::vector<Generated> generate_batch(const std::vector<Request>& r, const Options& o) const override {
       return model.generate_batch(r, o);
+    }
+    Generated continue_motion(const Matrix<double>& prefix, const std::string& text, Index frames, std::uint64_t seed,
+                              const Options& o, Index blend) const override {
+      return model.continue_motion(prefix, text, frames, seed, o, blend);
     }
     Index min_frames() const override { return model.min_frames(); }
     Index max_frames() const override { return model.max_frames(); }
