@@ -96,6 +96,11 @@ if(FCM_BUILD_TESTS)
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/train_threads_test.py
       --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
   set_tests_properties(cli_train_threads PROPERTIES TIMEOUT 600)
+  # generate --prefix: continuing real clips with the bundled model (frames kept, seam, turns), error paths.
+  add_test(NAME cli_control
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/control_test.py
+      --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
+  set_tests_properties(cli_control PROPERTIES TIMEOUT 300)
   # The README's main job: scripts/demo.sh on a copy of the project (its own generate-only build), BVH and HTML out.
   add_test(NAME demo_first_motion
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/demo_test.py --source ${PROJECT_SOURCE_DIR})

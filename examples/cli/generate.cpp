@@ -17,6 +17,8 @@
 // --precision bf16 runs the flow head's weight products in bfloat16 (fcm::Model::set_precision); the matrix
 // kernel (AVX-512, AVX2 or Eigen's, chosen from the CPU and the FCM_ISA environment variable) is named in the
 // timing line.
+// --prefix FILE [--skeleton S] [--blend N] continues the motion in FILE (fcm::Model::continue_motion,
+// docs/control.md): each output holds FILE's frames unchanged, then --seconds / --frames new ones (default 3 s).
 // --model defaults to FCM_DEFAULT_MODEL_DIR (set by the build; "models/flowcomotion-small" otherwise).
 //
 // Errors: exit 2 for bad usage (bad option, empty text, a length outside the model's range, a model directory
@@ -118,6 +120,9 @@ struct GenerateArgs {
   bool features = false;
   bool quiet = false;
   std::vector<std::string> out;
+  std::optional<std::string> prefix;    // --prefix FILE: continue this motion (docs/control.md)
+  std::optional<std::string> skeleton;  // of a .bvh prefix
+  Index blend = 8;
 };
 
 void run_generate(const GenerateArgs& a) {
@@ -132,6 +137,10 @@ void run_generate(const GenerateArgs& a) {
   }
   if (a.features && std::none_of(a.out.begin(), a.out.end(), [](const std::string& o) { return lower_extension(o) == ".npy"; }))
     throw UsageError("--features applies to .npy outputs only, and no --out is a .npy file");
+  if (a.prefix && a.features)
+    throw UsageError("--features does not apply with --prefix: the output is joints joined onto the prefix's "
+                     "(write .npy joints, .bvh or .html)");
+  if (a.skeleton && !a.prefix) throw UsageError("--skeleton applies to a .bvh --prefix only");
   if (a.text.empty() || fcm::text::tokenize_caption(a.text).empty())
     throw UsageError("--text '" + a.text + "': needs at least one word, e.g. \"a person walks forward\"");
   if (a.seconds && !(std::isfinite(*a.seconds) && *a.seconds > 0))
@@ -142,16 +151,25 @@ void run_generate(const GenerateArgs& a) {
   fcm::AnyModel model = load_model(a.model, a.solver);
   model.set_threads(a.threads);
   set_precision(model, a.precision);
-  const Index lo = model.min_frames(), hi = model.max_frames();
+  // With --prefix, the length is that of the new part, which leaves room in the model's window for the prefix.
+  const Index lo = a.prefix ? 1 : model.min_frames();
+  const Index hi = a.prefix ? model.max_frames() - fcm::kMinPrefixFrames : model.max_frames();
   const Index frames = a.frames ? *a.frames
                        : a.seconds ? static_cast<Index>(std::llround(*a.seconds * fcm::motion::kFps))
-                                   : std::min<Index>(120, hi);
+                                   : std::min<Index>(a.prefix ? 60 : 120, hi);
   if (frames < lo || frames > hi) {
     const std::string asked = a.seconds ? "--seconds " + fixed(*a.seconds, 2) + " (" + std::to_string(frames) + " frames)"
                                         : "--frames " + std::to_string(frames);
     throw UsageError(asked + ": outside the model's range of " + std::to_string(lo) + " to " + std::to_string(hi) +
                      " frames (" + fixed(lo / fcm::motion::kFps, 2) + " to " + fixed(hi / fcm::motion::kFps, 2) +
-                     " s at 20 fps)");
+                     " s at 20 fps" + (a.prefix ? std::string(", new frames after --prefix") : std::string()) + ")");
+  }
+  Matrix<double> prefix;
+  if (a.prefix) {
+    prefix = to_joints(read_motion(*a.prefix, a.skeleton, std::nullopt));
+    if (prefix.rows() < fcm::kMinPrefixFrames)
+      throw fcm::FormatError("--prefix " + *a.prefix + ": has " + std::to_string(prefix.rows()) + " frames, at least " +
+                             std::to_string(fcm::kMinPrefixFrames) + " are needed");
   }
 
   // A word outside the vocabulary would silently become <unk>: say which (not with --quiet: the result's
@@ -171,7 +189,12 @@ void run_generate(const GenerateArgs& a) {
   opt.cfg_scale = a.cfg;
   ProgressBar bar(!a.quiet && ::isatty(STDERR_FILENO));
   opt.progress = [&bar](int done, int total) { bar(done, total); };
-  const std::vector<fcm::Generated> out = model.generate_batch(req, opt);
+  std::vector<fcm::Generated> out;
+  if (a.prefix) {
+    for (const fcm::GenerateRequest& r : req) out.push_back(model.continue_motion(prefix, r.text, r.frames, r.seed, opt, a.blend));
+  } else {
+    out = model.generate_batch(req, opt);
+  }
 
   StagedOutputs staged;
   for (const std::string& o : a.out) {
@@ -199,7 +222,7 @@ void run_generate(const GenerateArgs& a) {
   if (!a.quiet) {
     const fcm::GenerationTimes& t = out.front().seconds;
     std::cerr << "flowcomotion: " << a.batch << " x " << frames << " frames (" << fixed(frames / fcm::motion::kFps, 2)
-              << " s) with " << model.description() << " (" << fcm::kernel_name(model.kernel()) << " kernel, "
+              << " s" << (a.prefix ? " after the " + std::to_string(prefix.rows()) + " of --prefix" : std::string()) << ") with " << model.description() << " (" << fcm::kernel_name(model.kernel()) << " kernel, "
               << fcm::precision_name(model.precision()) << "); text encoding " << fixed(t.text, 3) << " s, sampling "
               << fixed(t.sampling, 3) << " s, decoding " << fixed(t.decoding, 3) << " s" << std::endl;
   }
@@ -227,6 +250,11 @@ void add_generate(CLI::App& app) {
   add_precision_option(*cmd, a->precision);
   cmd->add_flag("--features", a->features, ".npy outputs hold the (T, 263) features instead of (T, 22, 3) joints");
   cmd->add_flag("--quiet", a->quiet, "no progress bar and no timings on stderr");
+  cmd->add_option("--prefix", a->prefix, "continue this motion (.bvh with --skeleton, .npy joints or features); "
+                  "--seconds / --frames are then the new part's length (default 3 s)");
+  add_skeleton_option(*cmd, a->skeleton);
+  cmd->add_option("--blend", a->blend, "frames over which the new part is blended onto the prefix (default 8)")
+      ->check(CLI::Range(Index(0), Index(200)));
   cmd->add_option("--out", a->out, "output .bvh, .npy or .html (repeat for several)")->required();
   cmd->callback([a] { run_generate(*a); });
 }
