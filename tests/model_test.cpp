@@ -684,3 +684,43 @@ TEST_CASE("Model continues a real clip: its frames unchanged, the new ones joine
   CHECK(AnyModel::load(shared_run().dir).continue_motion(walk.topRows(40), "a person turns left", 30, 3).joints ==
         m.continue_motion(walk.topRows(40), "a person turns left", 30, 3).joints);
 }
+
+TEST_CASE("Model makes one long motion of several prompts, each part continuing the last", "[model][control]") {
+  const PaperOrbit m = PaperOrbit::load(shared_run().dir);  // window 96: pieces of at most 48 new frames
+  const std::vector<MotionSegment> segments = {{"a person walks forward", 40}, {"a person turns left", 70},
+                                               {"a person waves both hands", 130}};
+  const Generated g = m.generate_sequence(segments, 11);
+  REQUIRE(g.joints.rows() == 240);
+  REQUIRE(g.features.rows() == 240);
+  CHECK(g.frames == 240);
+  CHECK(g.joints.allFinite());
+  CHECK(g.caption == "a person walks forward / a person turns left / a person waves both hands");
+  // The first segment is a generation of its own, seed as given.
+  CHECK(g.joints.topRows(40) == m.generate("a person walks forward", 40, 11).joints);
+  // The second is the first continued in pieces of at most 48 frames, 48 + 22 (seeds + 1, + 2); the third's
+  // first piece continues the two (seed + 3). Joins: 40, 88, 110, 158, 206. Each piece stands on the model's
+  // ground, y = 0, not on the lowest point of what it continues.
+  const ContinueOptions own_ground{8, 0.0};
+  CHECK(g.joints.topRows(88) == m.continue_motion(g.joints.topRows(40), "a person turns left", 48, 12, {}, own_ground).joints);
+  CHECK(g.joints.topRows(110) == m.continue_motion(g.joints.topRows(88), "a person turns left", 22, 13, {}, own_ground).joints);
+  CHECK(g.joints.topRows(158) ==
+        m.continue_motion(g.joints.topRows(110), "a person waves both hands", 48, 14, {}, own_ground).joints);
+  // Every join is continuous: at no join does the velocity change by more than the largest change inside a
+  // piece.
+  const auto accel = [&](Index t) { return (g.joints.row(t) - 2 * g.joints.row(t - 1) + g.joints.row(t - 2)).cwiseAbs().maxCoeff(); };
+  double inside = 0;
+  for (Index t = 2; t < 240; ++t)
+    if (t != 40 && t != 88 && t != 110 && t != 158 && t != 206) inside = std::max(inside, accel(t));
+  for (Index join : {Index(40), Index(88), Index(110), Index(158), Index(206)}) {
+    INFO("join at frame " << join);
+    CHECK(accel(join) <= inside);
+  }
+  CHECK(m.generate_sequence(segments, 11).joints == g.joints);
+  CHECK(AnyModel::load(shared_run().dir).generate_sequence(segments, 11).joints == g.joints);
+  CHECK_THROWS_WITH(m.generate_sequence({}, 0), Catch::Contains("no segments"));
+  CHECK_THROWS_WITH(m.generate_sequence({{"a person walks", 8}, {"a person runs", 40}}, 0),
+                    Catch::Contains("segment 0 has 8 frames; the first needs at least 9"));
+  CHECK_THROWS_WITH(m.generate_sequence({{"a person walks", 40}, {"a person runs", 0}}, 0),
+                    Catch::Contains("segment 1 (\"a person runs\") has 0 frames"));
+  CHECK_THROWS_WITH(m.generate_sequence({{"a person walks", 40}, {"", 10}}, 0), Catch::Contains("segment 1 has no text"));
+}

@@ -1,4 +1,4 @@
-// flowcomotion generate --text "..." [--seconds S | --frames N] [--seed K] [--steps N]
+// flowcomotion generate {--text "..." | --segment "..." S ...} [--seconds S | --frames N] [--seed K] [--steps N]
 //                       [--solver {euler|heun|midpoint|rk4}] [--cfg S] [--model DIR] [--batch N]
 //                       [--threads N] [--precision {fp32|bf16}] [--features] [--quiet] --out FILE [--out FILE ...]
 //
@@ -19,6 +19,8 @@
 // timing line.
 // --prefix FILE [--skeleton S] [--blend N] continues the motion in FILE (fcm::Model::continue_motion,
 // docs/control.md): each output holds FILE's frames unchanged, then --seconds / --frames new ones (default 3 s).
+// --segment TEXT SECONDS (repeated, instead of --text) makes one long motion of those parts in order, each
+// continuing the last (fcm::Model::generate_sequence); its length has no limit.
 // --model defaults to FCM_DEFAULT_MODEL_DIR (set by the build; "models/flowcomotion-small" otherwise).
 //
 // Errors: exit 2 for bad usage (bad option, empty text, a length outside the model's range, a model directory
@@ -120,6 +122,7 @@ struct GenerateArgs {
   bool features = false;
   bool quiet = false;
   std::vector<std::string> out;
+  std::vector<std::pair<std::string, double>> segments;  // --segment TEXT SECONDS ...: one long motion
   std::optional<std::string> prefix;    // --prefix FILE: continue this motion (docs/control.md)
   std::optional<std::string> skeleton;  // of a .bvh prefix
   Index blend = 8;
@@ -141,8 +144,24 @@ void run_generate(const GenerateArgs& a) {
     throw UsageError("--features does not apply with --prefix: the output is joints joined onto the prefix's "
                      "(write .npy joints, .bvh or .html)");
   if (a.skeleton && !a.prefix) throw UsageError("--skeleton applies to a .bvh --prefix only");
-  if (a.text.empty() || fcm::text::tokenize_caption(a.text).empty())
-    throw UsageError("--text '" + a.text + "': needs at least one word, e.g. \"a person walks forward\"");
+  if (!a.segments.empty()) {
+    if (!a.text.empty())
+      throw UsageError("--text and --segment exclude each other (--segment TEXT SECONDS gives each part's text)");
+    if (a.seconds || a.frames)
+      throw UsageError("--seconds / --frames do not apply with --segment (each segment has its seconds)");
+    if (a.prefix) throw UsageError("--prefix and --segment cannot be combined yet");
+    for (size_t i = 0; i < a.segments.size(); ++i) {
+      const auto& [text, secs] = a.segments[i];
+      if (text.empty() || fcm::text::tokenize_caption(text).empty())
+        throw UsageError("--segment " + std::to_string(i + 1) + " '" + text + "': needs at least one word");
+      if (!(std::isfinite(secs) && secs * fcm::motion::kFps >= 1))
+        throw UsageError("--segment " + std::to_string(i + 1) + " '" + text + "' " + fixed(secs, 2) +
+                         ": the seconds must be finite and at least one frame (0.05)");
+    }
+  } else if (a.text.empty() || fcm::text::tokenize_caption(a.text).empty()) {
+    throw UsageError("--text '" + a.text + "': needs at least one word, e.g. \"a person walks forward\" (or give "
+                     "--segment TEXT SECONDS)");
+  }
   if (a.seconds && !(std::isfinite(*a.seconds) && *a.seconds > 0))
     throw UsageError("--seconds " + std::to_string(*a.seconds) + ": must be a finite number > 0");
   if (a.cfg && !(std::isfinite(*a.cfg) && *a.cfg >= 0))
@@ -174,11 +193,19 @@ void run_generate(const GenerateArgs& a) {
 
   // A word outside the vocabulary would silently become <unk>: say which (not with --quiet: the result's
   // unknown_words has them), and refuse a prompt with none known.
-  if (const auto c = model.coverage(a.text)) {
-    if (c->knows_nothing()) throw UsageError("--text: " + fcm::text::no_known_word_message(a.text, *c));
-    if (!c->unknown.empty() && !a.quiet) {
-      std::cerr << "flowcomotion: warning: the model does not know " << c->unknown_text()
-                << " (read as <unk>; it knows the words of its training captions, stage3/vocabulary.json)" << std::endl;
+  std::vector<std::string> texts{a.text};
+  if (!a.segments.empty()) {
+    texts.clear();
+    for (const auto& sg : a.segments) texts.push_back(sg.first);
+  }
+  for (const std::string& text : texts) {
+    if (const auto c = model.coverage(text)) {
+      const std::string option = a.segments.empty() ? "--text" : "--segment '" + text + "'";
+      if (c->knows_nothing()) throw UsageError(option + ": " + fcm::text::no_known_word_message(text, *c));
+      if (!c->unknown.empty() && !a.quiet) {
+        std::cerr << "flowcomotion: warning: the model does not know " << c->unknown_text()
+                  << " (read as <unk>; it knows the words of its training captions, stage3/vocabulary.json)" << std::endl;
+      }
     }
   }
   model.check_memory(a.batch, frames);
@@ -190,8 +217,13 @@ void run_generate(const GenerateArgs& a) {
   ProgressBar bar(!a.quiet && ::isatty(STDERR_FILENO));
   opt.progress = [&bar](int done, int total) { bar(done, total); };
   std::vector<fcm::Generated> out;
-  if (a.prefix) {
-    for (const fcm::GenerateRequest& r : req) out.push_back(model.continue_motion(prefix, r.text, r.frames, r.seed, opt, a.blend));
+  std::vector<fcm::MotionSegment> segments;
+  for (const auto& [text, secs] : a.segments)
+    segments.push_back({text, static_cast<Index>(std::llround(secs * fcm::motion::kFps))});
+  if (!segments.empty()) {
+    for (const fcm::GenerateRequest& r : req) out.push_back(model.generate_sequence(segments, r.seed, opt, a.blend));
+  } else if (a.prefix) {
+    for (const fcm::GenerateRequest& r : req) out.push_back(model.continue_motion(prefix, r.text, r.frames, r.seed, opt, {a.blend, {}}));
   } else {
     out = model.generate_batch(req, opt);
   }
@@ -221,8 +253,12 @@ void run_generate(const GenerateArgs& a) {
   staged.commit();
   if (!a.quiet) {
     const fcm::GenerationTimes& t = out.front().seconds;
-    std::cerr << "flowcomotion: " << a.batch << " x " << frames << " frames (" << fixed(frames / fcm::motion::kFps, 2)
-              << " s" << (a.prefix ? " after the " + std::to_string(prefix.rows()) + " of --prefix" : std::string()) << ") with " << model.description() << " (" << fcm::kernel_name(model.kernel()) << " kernel, "
+    const Index made = segments.empty() ? frames : out.front().frames;
+    const std::string how = a.prefix ? " after the " + std::to_string(prefix.rows()) + " of --prefix"
+                            : segments.empty() ? std::string()
+                                               : " in " + std::to_string(segments.size()) + " segments";
+    std::cerr << "flowcomotion: " << a.batch << " x " << made << " frames (" << fixed(made / fcm::motion::kFps, 2)
+              << " s" << how << ") with " << model.description() << " (" << fcm::kernel_name(model.kernel()) << " kernel, "
               << fcm::precision_name(model.precision()) << "); text encoding " << fixed(t.text, 3) << " s, sampling "
               << fixed(t.sampling, 3) << " s, decoding " << fixed(t.decoding, 3) << " s" << std::endl;
   }
@@ -234,7 +270,10 @@ void add_generate(CLI::App& app) {
   auto a = std::make_shared<GenerateArgs>();
   CLI::App* cmd =
       app.add_subcommand("generate", "generate motions from text with a trained model; write .bvh, .npy or .html");
-  cmd->add_option("--text", a->text, "what the motion shows, e.g. \"a person walks forward, then turns left\"")->required();
+  cmd->add_option("--text", a->text, "what the motion shows, e.g. \"a person walks forward, then turns left\"");
+  cmd->add_option("--segment", a->segments,
+                  "TEXT SECONDS: one part of a long motion (repeat, in order; instead of --text): each part "
+                  "continues the last, without limit on the total length");
   CLI::Option* seconds =
       add_optional(*cmd, "--seconds", a->seconds, "length in seconds (20 fps; default 6, or the model's maximum)");
   seconds->excludes(add_optional(*cmd, "--frames", a->frames, "length in frames at 20 fps"));

@@ -111,6 +111,19 @@ struct Generated {
   std::vector<std::string> unknown_words;  // words of the caption the text encoder read as <unk> (if it reports them)
 };
 
+// How Model::continue_motion joins the new frames onto the prefix (motion::continue_after).
+struct ContinueOptions {
+  Index blend_frames = 8;        // frames over which the rest of the difference at the seam fades out
+  std::optional<double> ground;  // the height the prefix stands on (m); unset: its lowest joint over all its
+                                 // frames, HumanML3D's floor (generate_sequence passes 0, the model's own)
+};
+
+// One part of a long motion (Model::generate_sequence): what it shows and for how many frames (20 fps).
+struct MotionSegment {
+  std::string text;
+  Index frames = 0;
+};
+
 // The shortest prefix Model::continue_motion takes: 9 joint frames give 8 feature frames, two latent frames, of
 // which the first is held (the one next to the seam is regenerated: the encoder saw the clip's end there).
 inline constexpr Index kMinPrefixFrames = 9;
@@ -363,10 +376,10 @@ class Model {
   // window: the last C = min(P, max_frames() - frames) prefix frames (C >= kMinPrefixFrames) are encoded by
   // the autoencoder and held on the latent path while the rest of the window is generated
   // (FlowMatching::sample_known); the decoded window is joined onto the prefix at its last frame
-  // (motion::continue_after, over blend_frames frames). Needs a flow-matching head; features of the result
+  // (motion::continue_after, as `join` says). Needs a flow-matching head; features of the result
   // are the decoded window's (C + frames rows: the model's version of the prefix tail, then the new frames).
   Generated continue_motion(const Matrix<double>& prefix, const std::string& text, Index frames, std::uint64_t seed,
-                            const Options& opt = {}, Index blend_frames = 8) const {
+                            const Options& opt = {}, const ContinueOptions& join = {}) const {
     using Network = decltype(std::declval<const Head&>().network());
     if constexpr (!requires(Generator& g, Network net, const Matrix<Scalar>& m, const Padding& p,
                             const KnownLatent<Scalar>& k) { g.sample_known(net, m, p, p, Matrix<Scalar>(m), k); }) {
@@ -451,7 +464,9 @@ class Model {
       if (detail::first_nonfinite(g.features.data(), g.features.size()) >= 0)
         throw NumericalError("Model::continue_motion: the motion for \"" + text + "\" (seed " + std::to_string(seed) +
                              ") has a non-finite value (the model's weights or the sampling settings make it overflow)");
-      const Matrix<double> stitched = motion::continue_after(context, motion::recover_from_ric(g.features), blend_frames);
+      const double ground = join.ground ? *join.ground : motion::floor_height(prefix);
+      const Matrix<double> stitched =
+          motion::continue_after(context, motion::recover_from_ric(g.features), join.blend_frames, ground);
       g.joints.resize(P + frames, motion::kJointsDim);
       g.joints.topRows(P) = prefix;
       g.joints.bottomRows(frames) = stitched.bottomRows(frames);
@@ -462,6 +477,72 @@ class Model {
       g.seconds = times;
       return g;
     }
+  }
+
+  // One motion of several prompts, as long as wanted (docs/control.md): segment 0 is generated, every later
+  // piece continues the motion so far (continue_motion: the window's tail of what exists is held, the rest is
+  // generated, so each transition is the model's, not a cut). A segment longer than half the window is made
+  // in pieces of at most half the window, each continuing the last, so that the model always sees at least
+  // half a window of context. Joints [sum of frames, 66], segment i on its own rows, in order; features: each
+  // frame's decoded features from the call that generated it. Piece k (counted over all segments) uses seed
+  // + k. Time and memory are one window per piece: linear in the total length, without limit.
+  Generated generate_sequence(const std::vector<MotionSegment>& segments, std::uint64_t seed, const Options& opt = {},
+                              Index blend_frames = 8) const {
+    if (segments.empty()) throw ConfigError("Model::generate_sequence: no segments");
+    for (size_t i = 0; i < segments.size(); ++i) {
+      if (segments[i].frames < 1)
+        throw ConfigError("Model::generate_sequence: segment " + std::to_string(i) + " (\"" + segments[i].text +
+                          "\") has " + std::to_string(segments[i].frames) + " frames, expected >= 1");
+      if (segments[i].text.empty() || text::tokenize_caption(segments[i].text).empty())
+        throw ConfigError("Model::generate_sequence: segment " + std::to_string(i) + " has no text (expected a caption "
+                          "such as \"a person walks forward\")");
+    }
+    if (segments.front().frames < kMinPrefixFrames)
+      throw ConfigError("Model::generate_sequence: segment 0 has " + std::to_string(segments.front().frames) +
+                        " frames; the first needs at least " + std::to_string(kMinPrefixFrames) +
+                        " for the next ones to continue it");
+    const Index piece = std::max<Index>(1, max_frames() / 2);
+    Index total = 0;
+    for (const MotionSegment& g : segments) total += g.frames;
+    Generated out;
+    out.caption = segments.front().text;
+    for (size_t i = 1; i < segments.size(); ++i) out.caption += " / " + segments[i].text;
+    out.frames = total;
+    out.seed = seed;
+    out.joints.resize(total, motion::kJointsDim);
+    out.features.resize(total, motion::kFeatureDim);
+    Index done = 0;
+    std::uint64_t k = 0;
+    const auto add_times = [&](const GenerationTimes& t) {
+      out.seconds.text += t.text;
+      out.seconds.sampling += t.sampling;
+      out.seconds.decoding += t.decoding;
+    };
+    for (const MotionSegment& g : segments) {
+      for (Index left = g.frames; left > 0;) {
+        const Index n = done == 0 ? std::min(left, max_frames()) : std::min(left, piece);
+        Generated part;
+        if (done == 0) {
+          part = generate(g.text, n, seed + k++, opt);
+        } else {
+          // Only the tail the window can hold is handed on: the cost of a piece does not grow with the motion.
+          const Index tail = std::min(done, max_frames());
+          // Every piece is in the model's frame, standing on y = 0: so is what it continues (not re-measured
+          // from the motion so far, whose feet dip below the floor at times: a long motion would sink).
+          part = continue_motion(out.joints.middleRows(done - tail, tail), g.text, n, seed + k++, opt,
+                                 ContinueOptions{blend_frames, 0.0});
+        }
+        out.joints.middleRows(done, n) = part.joints.bottomRows(n);
+        out.features.middleRows(done, n) = part.features.bottomRows(n);
+        for (const std::string& w : part.unknown_words)
+          if (std::find(out.unknown_words.begin(), out.unknown_words.end(), w) == out.unknown_words.end())
+            out.unknown_words.push_back(w);
+        add_times(part.seconds);
+        done += n;
+        left -= n;
+      }
+    }
+    return out;
   }
 
   // The memory generate_batch needs beyond the loaded model for `batch` motions of `frames` frames: per
@@ -608,10 +689,15 @@ class AnyModel {
   std::vector<Generated> generate_batch(const std::vector<Request>& requests, const Options& opt = {}) const {
     return impl_->generate_batch(requests, opt);
   }
+  // Model::generate_sequence of the loaded model.
+  Generated generate_sequence(const std::vector<MotionSegment>& segments, std::uint64_t seed, const Options& opt = {},
+                              Index blend_frames = 8) const {
+    return impl_->generate_sequence(segments, seed, opt, blend_frames);
+  }
   // Model::continue_motion of the loaded model.
   Generated continue_motion(const Matrix<double>& prefix, const std::string& text, Index frames, std::uint64_t seed,
-                            const Options& opt = {}, Index blend_frames = 8) const {
-    return impl_->continue_motion(prefix, text, frames, seed, opt, blend_frames);
+                            const Options& opt = {}, const ContinueOptions& join = {}) const {
+    return impl_->continue_motion(prefix, text, frames, seed, opt, join);
   }
   Index min_frames() const { return impl_->min_frames(); }
   Index max_frames() const { return impl_->max_frames(); }
@@ -633,7 +719,8 @@ class AnyModel {
     virtual ~Concept() = default;
     virtual std::vector<Generated> generate_batch(const std::vector<Request>&, const Options&) const = 0;
     virtual Generated continue_motion(const Matrix<double>&, const std::string&, Index, std::uint64_t, const Options&,
-                                      Index) const = 0;
+                                      const ContinueOptions&) const = 0;
+    virtual Generated generate_sequence(const std::vector<MotionSegment>&, std::uint64_t, const Options&, Index) const = 0;
     virtual Index min_frames() const = 0;
     virtual Index max_frames() const = 0;
     virtual std::uint64_t generation_bytes(Index batch, Index frames) const = 0;
@@ -653,8 +740,12 @@ class AnyModel {
       return model.generate_batch(r, o);
     }
     Generated continue_motion(const Matrix<double>& prefix, const std::string& text, Index frames, std::uint64_t seed,
-                              const Options& o, Index blend) const override {
-      return model.continue_motion(prefix, text, frames, seed, o, blend);
+                              const Options& o, const ContinueOptions& join) const override {
+      return model.continue_motion(prefix, text, frames, seed, o, join);
+    }
+    Generated generate_sequence(const std::vector<MotionSegment>& segments, std::uint64_t seed, const Options& o,
+                                Index blend) const override {
+      return model.generate_sequence(segments, seed, o, blend);
     }
     Index min_frames() const override { return model.min_frames(); }
     Index max_frames() const override { return model.max_frames(); }

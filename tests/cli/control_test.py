@@ -6,7 +6,10 @@
     1.5x the clip's own largest frame-to-frame velocity change (measured on 2026-12-22: at most 1.3x);
   - the new part does what the prompt says: "turns left" turns the body's facing by more than +45 degrees,
     "turns right" by less than -45, "walks forward" stays within 30 (prompt checks' convention: eval/prompts.hpp);
-and the error paths: a prefix too short, --features or a new part too long with --prefix, --skeleton without
+Long motions (--segment TEXT SECONDS ...): 60 s of walking in six segments keeps its root height (per 10 s
+within 3 cm) and its ground (within 2 cm of 0), every join's velocity change is within the largest inside
+the pieces, and "walks forward" 5 s then "walks backward" 5 s goes > 1 m forward, then > 1 m backward.
+And the error paths: a prefix too short, --features or a new part too long with --prefix, --skeleton without
 it, a .bvh prefix without --skeleton, a missing file: one line, the right exit status, no output left.
 Run by ctest:
     /usr/bin/python3 tests/cli/control_test.py --binary build/examples/flowcomotion --data-dir ../shared/data
@@ -95,6 +98,51 @@ with tempfile.TemporaryDirectory(prefix="fcm-control-") as tmp:
                     failures.append(f"{what}: the new part turns {turn:+.0f} degrees")
     print(f"worst seam: {worst_ratio:.2f}x the clip's largest velocity change")
 
+    # A long motion: 60 s of walking in six 10 s segments, and a forward-then-backward pair.
+    def sequence(segments, seed, out):
+        cmd = ["generate", "--quiet", "--seed", str(seed), "--out", out]
+        for text, secs in segments:
+            cmd += ["--segment", text, str(secs)]
+        run(*cmd)
+        return np.load(out).astype(np.float64) if os.path.isfile(out) else None
+
+    for seed in range(2):
+        j = sequence([("a person walks forward", 10)] * 6, seed, os.path.join(tmp, "long.npy"))
+        if j is None or j.shape != (1200, 22, 3):
+            failures.append(f"60 s sequence seed {seed}: shape {None if j is None else j.shape}, expected (1200, 22, 3)")
+            continue
+        root = [j[i * 200:(i + 1) * 200, 0, 1].mean() for i in range(6)]
+        ground = [j[i * 200:(i + 1) * 200].min(axis=1)[:, 1].mean() for i in range(6)]
+        # measured on 2026-12-22: root 0.853-0.862 m, ground within 5 mm of 0 (it sank 3.5 cm when each piece
+        # was put on the lowest point of what it continued)
+        if max(abs(r - root[0]) for r in root) > 0.03 or max(abs(g) for g in ground) > 0.02:
+            failures.append(f"60 s sequence seed {seed}: the root height (per 10 s: {np.round(root, 3)}) or the "
+                            f"ground ({np.round(ground, 3)}) drifts")
+        accel = np.abs(j[2:] - 2 * j[1:-1] + j[:-2]).max(axis=(1, 2))  # accel[t - 2] is frame t's
+        # where one call ends and the next begins: the first piece up to the window (196 frames), every later one
+        # at most half of it, per segment (Model::generate_sequence)
+        joins, done = [], 0
+        for _ in range(6):
+            left = 200
+            while left > 0:
+                n = min(left, 196 if done == 0 else 98)
+                done += n
+                left -= n
+                if done < 1200:
+                    joins.append(done)
+        inside = np.delete(accel, [t - 2 for t in joins])
+        if max(accel[t - 2] for t in joins) > inside.max():
+            failures.append(f"60 s sequence seed {seed}: a join's velocity change {max(accel[t - 2] for t in joins):.3f} "
+                            f"exceeds the largest inside the pieces ({inside.max():.3f})")
+        j = sequence([("a person walks forward", 5), ("a person walks backward", 5)], seed, os.path.join(tmp, "fb.npy"))
+        if j is not None:
+            yaw = facing_yaw(j)
+            step = np.diff(j[:, 0, :], axis=0)
+            along = step[:, 0] * np.sin(yaw[:-1]) + step[:, 2] * np.cos(yaw[:-1])  # along the facing direction
+            first, second = along[:99].sum(), along[120:].sum()
+            if not (first > 1.0 and second < -1.0):
+                failures.append(f"forward-then-backward seed {seed}: {first:+.2f} m then {second:+.2f} m along the facing")
+
     # Errors: one line, the exit status, nothing written.
     walk = os.path.join(CLIPS, "dataset-1_walk_normal_001.bvh")
     short = os.path.join(tmp, "short.npy")
@@ -109,6 +157,19 @@ with tempfile.TemporaryDirectory(prefix="fcm-control-") as tmp:
         (["--prefix", walk], 2, "needs --skeleton"),
         (["--prefix", os.path.join(tmp, "missing.bvh"), "--skeleton", "bandai"], 1, "no such file"),
     ]
+    # with --segment instead of --text
+    seg_cases = [
+        (["--text", "a person walks", "--segment", "a person runs", "3"], "--text and --segment exclude each other"),
+        (["--segment", "a person runs", "0"], "at least one frame"),
+        (["--segment", "a person runs", "3", "--seconds", "2"], "do not apply with --segment"),
+        (["--segment", "a person runs", "3", "--prefix", walk, "--skeleton", "bandai"], "cannot be combined"),
+    ]
+    for extra, message in seg_cases:
+        p = run("generate", "--out", out, *extra, want=2)
+        if len(p.stderr.strip().splitlines()) != 1 or message not in p.stderr:
+            failures.append(f"{extra}: stderr {p.stderr!r}, expected one line with {message!r}")
+        if os.path.exists(out):
+            failures.append(f"{extra}: an output was written")
     for extra, status, message in cases:
         p = run("generate", "--text", "a person walks", "--out", out, *extra, want=status)
         lines = p.stderr.strip().splitlines()
@@ -122,4 +183,4 @@ for f in failures:
 if failures:
     sys.exit(1)
 print("OK: continuations keep the clip's frames bit for bit, join it within 1.5x its own velocity changes and "
-      "turn as their prompts say")
+      "turn as their prompts say; 60 s sequences keep their height; forward then backward reverses")

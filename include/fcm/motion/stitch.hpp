@@ -4,7 +4,7 @@
 // Generated joints come out of recover_from_ric in the model's canonical frame (frame 0 at the origin, facing
 // +Z, the floor at y = 0); the given ones are wherever the user's clip is. continue_after places the
 // generated motion so that, at the last given frame, its root is where the given root is (x, z) and it faces
-// the same way (a rotation about the vertical through the root), with the given clip's floor; what is still
+// the same way (a rotation about the vertical through the root), on the given clip's ground; what is still
 // different at that frame (the pose the model reconstructed is close to the given one, not equal), in
 // position r0 and in velocity r1 (the last given step against the generated one), is added to the k-th
 // following frame as w(k) (r0 + k r1), w falling from 1 to 0 over `blend_frames` frames as a raised cosine:
@@ -20,6 +20,7 @@
 #include <algorithm>
 #include <cmath>
 #include <numbers>
+#include <optional>
 #include <string>
 
 namespace fcm::inline FCM_ABI::motion {
@@ -27,8 +28,11 @@ namespace fcm::inline FCM_ABI::motion {
 // given [P, 66] (P >= 1) followed by generated frames [P, T) of generated [T, 66], whose frames [0, P) are the
 // model's version of the given ones: rows [0, P) of the result are `given`, unchanged; rows [P, T) are the
 // generated frames moved rigidly onto the given motion at frame P - 1, plus the remaining differences at that
-// frame faded out over blend_frames frames (0: not faded, the rigid move only).
-inline Matrix<double> continue_after(const Matrix<double>& given, const Matrix<double>& generated, Index blend_frames = 8) {
+// frame faded out over blend_frames frames (0: not faded, the rigid move only). given_ground: the height of
+// the ground the given motion stands on (default: its lowest joint over every frame, HumanML3D's floor);
+// generated is taken to stand on y = 0, as recover_from_ric places a model's motion.
+inline Matrix<double> continue_after(const Matrix<double>& given, const Matrix<double>& generated, Index blend_frames = 8,
+                                     std::optional<double> given_ground = std::nullopt) {
   const Index P = given.rows(), T = generated.rows();
   if (given.cols() != (3 * kNumJoints) || generated.cols() != (3 * kNumJoints))
     throw ShapeError("continue_after: joints must be [T, 66], got " + shape_of(given) + " and " + shape_of(generated));
@@ -39,7 +43,8 @@ inline Matrix<double> continue_after(const Matrix<double>& given, const Matrix<d
   const Index s = P - 1;  // the seam: the last given frame
   const double yaw = facing_yaw(given, s) - facing_yaw(generated, s);
   const double c = std::cos(yaw), sn = std::sin(yaw);
-  const double lift = floor_height(given);
+  // The generated motion stands on y = 0 (the model's frame); the given one on given_ground.
+  const double lift = given_ground ? *given_ground : floor_height(given);
   // rotate about +Y by yaw (z towards x), about the generated root at the seam, then onto the given root
   const double gx = generated(s, 0), gz = generated(s, 2), tx = given(s, 0), tz = given(s, 2);
   const auto place = [&](Index t, int j, double out[3]) {
