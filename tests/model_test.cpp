@@ -2,6 +2,7 @@
 // stages written with the library's own savers), and the kinematic prompt checks on real Bandai-Namco clips.
 #include <catch2/catch.hpp>
 
+#include "fcm/eval/foot_skating.hpp"
 #include "fcm/eval/prompts.hpp"
 #include "fcm/io/checksums.hpp"
 #include "fcm/io/npy.hpp"
@@ -601,6 +602,37 @@ TEST_CASE("direction check tells real walks forward from walks backward", "[eval
   CHECK(n >= 28);
   // A standing wave goes nowhere.
   CHECK(eval::classify_direction(load_clip(2, "dataset-2_wave-left-hand_normal_001").joints).label == "none");
+}
+
+TEST_CASE("foot skating: real walking slides in a third to two fifths of its steps, standing in none", "[eval][skating]") {
+  for (const std::string& name : {"dataset-1_walk_normal_001", "dataset-1_walk_normal_002", "dataset-1_walk_active_001",
+                                  "dataset-1_walk_active_002"}) {
+    INFO(name);
+    const double r = eval::foot_skating_ratio(load_clip(1, name).joints);
+    CHECK(r >= 0.15);
+    CHECK(r <= 0.45);
+  }
+  for (const std::string& name : {"dataset-1_bow_normal_001", "dataset-1_bye_normal_001"}) {
+    INFO(name);
+    CHECK(eval::foot_skating_ratio(load_clip(1, name).joints) <= 0.02);
+  }
+  // The definition on a made-up motion: one toe sliding 3 cm per frame on the floor skates in every step;
+  // at 2 cm per frame, or 6 cm above the floor, in none; both rules are strict and the ground can be given.
+  Matrix<double> j = Matrix<double>::Zero(11, 66);
+  for (Index t = 0; t < 11; ++t) {
+    for (int k = 0; k < 22; ++k) j(t, 3 * k + 1) = 0.5;  // every joint half a metre up...
+    j(t, 3 * 10 + 1) = 0.0;                              // ...but the left toe, on the floor
+    j(t, 3 * 10) = 0.03 * static_cast<double>(t);
+  }
+  CHECK(eval::foot_skating_ratio(j) == 1.0);
+  Matrix<double> slow = j;
+  slow.col(30) *= 2.0 / 3.0;
+  CHECK(eval::foot_skating_ratio(slow) == 0.0);
+  Matrix<double> lifted = j;
+  lifted.col(31).array() = 0.06;
+  CHECK(eval::foot_skating_ratio(lifted) == 1.0);  // the ground is its own lowest joint: the toe is on it
+  CHECK(eval::foot_skating_ratio(lifted, {.ground = 0.0}) == 0.0);
+  CHECK_THROWS_WITH(eval::foot_skating_ratio(j.topRows(1)), Catch::Contains("joints must be [T >= 2, 66], got [1, 66]"));
 }
 
 TEST_CASE("prompt suite evaluation scores a generator per attribute", "[eval][prompts]") {
