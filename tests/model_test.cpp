@@ -605,14 +605,14 @@ TEST_CASE("direction check tells real walks forward from walks backward", "[eval
 }
 
 TEST_CASE("foot skating: real walking slides in a third to two fifths of its steps, standing in none", "[eval][skating]") {
-  for (const std::string& name : {"dataset-1_walk_normal_001", "dataset-1_walk_normal_002", "dataset-1_walk_active_001",
-                                  "dataset-1_walk_active_002"}) {
+  for (const char* name : {"dataset-1_walk_normal_001", "dataset-1_walk_normal_002", "dataset-1_walk_active_001",
+                           "dataset-1_walk_active_002"}) {
     INFO(name);
     const double r = eval::foot_skating_ratio(load_clip(1, name).joints);
     CHECK(r >= 0.15);
     CHECK(r <= 0.45);
   }
-  for (const std::string& name : {"dataset-1_bow_normal_001", "dataset-1_bye_normal_001"}) {
+  for (const char* name : {"dataset-1_bow_normal_001", "dataset-1_bye_normal_001"}) {
     INFO(name);
     CHECK(eval::foot_skating_ratio(load_clip(1, name).joints) <= 0.02);
   }

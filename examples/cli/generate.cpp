@@ -38,6 +38,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <charconv>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
@@ -122,11 +123,24 @@ struct GenerateArgs {
   bool features = false;
   bool quiet = false;
   std::vector<std::string> out;
-  std::vector<std::pair<std::string, double>> segments;  // --segment TEXT SECONDS ...: one long motion
+  // --segment TEXT SECONDS ...: one long motion. The seconds are read here, not by CLI11 (its pair-of-number
+  // conversion trips GCC 12's -Wmaybe-uninitialized), so that a bad number names its segment.
+  std::vector<std::pair<std::string, std::string>> segments;
   std::optional<std::string> prefix;    // --prefix FILE: continue this motion (docs/control.md)
   std::optional<std::string> skeleton;  // of a .bvh prefix
   Index blend = 8;
 };
+
+// The SECONDS of --segment number i + 1, as a number.
+double segment_seconds(size_t i, const std::pair<std::string, std::string>& segment) {
+  const std::string& v = segment.second;
+  double secs = 0;
+  const auto [end, ec] = std::from_chars(v.data(), v.data() + v.size(), secs);
+  if (ec != std::errc() || end != v.data() + v.size())
+    throw UsageError("--segment " + std::to_string(i + 1) + " '" + segment.first + "' " + v +
+                     ": the seconds must be a number, e.g. --segment \"a person walks forward\" 4");
+  return secs;
+}
 
 void run_generate(const GenerateArgs& a) {
   {
@@ -151,7 +165,8 @@ void run_generate(const GenerateArgs& a) {
       throw UsageError("--seconds / --frames do not apply with --segment (each segment has its seconds)");
     if (a.prefix) throw UsageError("--prefix and --segment cannot be combined yet");
     for (size_t i = 0; i < a.segments.size(); ++i) {
-      const auto& [text, secs] = a.segments[i];
+      const std::string& text = a.segments[i].first;
+      const double secs = segment_seconds(i, a.segments[i]);
       if (text.empty() || fcm::text::tokenize_caption(text).empty())
         throw UsageError("--segment " + std::to_string(i + 1) + " '" + text + "': needs at least one word");
       if (!(std::isfinite(secs) && secs * fcm::motion::kFps >= 1))
@@ -218,8 +233,9 @@ void run_generate(const GenerateArgs& a) {
   opt.progress = [&bar](int done, int total) { bar(done, total); };
   std::vector<fcm::Generated> out;
   std::vector<fcm::MotionSegment> segments;
-  for (const auto& [text, secs] : a.segments)
-    segments.push_back({text, static_cast<Index>(std::llround(secs * fcm::motion::kFps))});
+  for (size_t i = 0; i < a.segments.size(); ++i)
+    segments.push_back({a.segments[i].first,
+                        static_cast<Index>(std::llround(segment_seconds(i, a.segments[i]) * fcm::motion::kFps))});
   if (!segments.empty()) {
     for (const fcm::GenerateRequest& r : req) out.push_back(model.generate_sequence(segments, r.seed, opt, a.blend));
   } else if (a.prefix) {

@@ -161,6 +161,7 @@ with tempfile.TemporaryDirectory(prefix="fcm-control-") as tmp:
     seg_cases = [
         (["--text", "a person walks", "--segment", "a person runs", "3"], "--text and --segment exclude each other"),
         (["--segment", "a person runs", "0"], "at least one frame"),
+        (["--segment", "a person runs", "3s"], "the seconds must be a number"),
         (["--segment", "a person runs", "3", "--seconds", "2"], "do not apply with --segment"),
         (["--segment", "a person runs", "3", "--prefix", walk, "--skeleton", "bandai"], "cannot be combined"),
     ]
