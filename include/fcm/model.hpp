@@ -295,13 +295,7 @@ class Model {
   std::vector<Generated> generate_batch(const std::vector<Request>& requests, const Options& opt = {}) const {
     if (requests.empty()) throw ConfigError("Model::generate_batch: no requests");
     for (const Request& r : requests) check_request(r);
-    const int steps = opt.steps == 0 ? static_cast<int>(cfg_.flow.sample_steps) : opt.steps;
-    if (steps < 1) throw ConfigError("Model::generate: steps must be >= 1 (0 = the run's " +
-                                               std::to_string(cfg_.flow.sample_steps) + "), got " + std::to_string(opt.steps));
-    const double scale = opt.cfg_scale.value_or(cfg_.flow.cfg_scale);
-    if (!(std::isfinite(scale) && scale >= 0))
-      throw ConfigError("Model::generate: cfg_scale must be finite and >= 0, got " + std::to_string(scale));
-    Generator gen = Traits::make(cfg_.flow, steps, scale);
+    Generator gen = make_generator(opt, "Model::generate");
     check_memory(static_cast<Index>(requests.size()),
                  std::max_element(requests.begin(), requests.end(), [](const Request& x, const Request& y) {
                    return x.frames < y.frames;
@@ -314,10 +308,7 @@ class Model {
     for (size_t b = 0; b < requests.size(); ++b) {
       captions.push_back(requests[b].text);
       lengths.push_back(requests[b].frames);
-      if (const auto c = coverage(requests[b].text)) {
-        if (c->knows_nothing()) throw ConfigError("Model::generate: " + text::no_known_word_message(requests[b].text, *c));
-        unknown[b] = c->unknown;
-      }
+      unknown[b] = unknown_words(requests[b].text, "Model::generate");
     }
     GenerationTimes times;
     auto t0 = std::chrono::steady_clock::now();
@@ -329,11 +320,7 @@ class Model {
     const Padding lat = vae_latent_padding(frames);
     const Index D = head_->latent_dim();
     Matrix<Scalar> z = Matrix<Scalar>::Zero(lat.rows(), D);
-    for (Index b = 0; b < B; ++b) {
-      Rng rng(requests[static_cast<size_t>(b)].seed);
-      for (Index r = b * lat.time; r < b * lat.time + lat.length(b); ++r)
-        for (Index d = 0; d < D; ++d) z(r, d) = static_cast<Scalar>(rng.normal());
-    }
+    for (Index b = 0; b < B; ++b) draw_start(z, lat, b, requests[static_cast<size_t>(b)].seed);
     Rng step_noise(model_detail::mix_seeds(requests));
     const auto on_step = [&](const SampleStep<Scalar>& s) {
       if (opt.progress) opt.progress(s.step, s.steps);
@@ -403,17 +390,8 @@ class Model {
       const Index C = std::min(P, max_frames() - frames), W = C + frames;
       check_request(Request{text, W, seed});
       check_memory(1, W);
-      const int steps = opt.steps == 0 ? static_cast<int>(cfg_.flow.sample_steps) : opt.steps;
-      if (steps < 1) throw ConfigError("Model::continue_motion: steps must be >= 1, got " + std::to_string(opt.steps));
-      const double scale = opt.cfg_scale.value_or(cfg_.flow.cfg_scale);
-      if (!(std::isfinite(scale) && scale >= 0))
-        throw ConfigError("Model::continue_motion: cfg_scale must be finite and >= 0, got " + std::to_string(scale));
-      Generator gen = Traits::make(cfg_.flow, steps, scale);
-      std::vector<std::string> unknown;
-      if (const auto c = coverage(text)) {
-        if (c->knows_nothing()) throw ConfigError("Model::continue_motion: " + text::no_known_word_message(text, *c));
-        unknown = c->unknown;
-      }
+      Generator gen = make_generator(opt, "Model::continue_motion");
+      std::vector<std::string> unknown = unknown_words(text, "Model::continue_motion");
 
       GenerationTimes times;
       auto t0 = std::chrono::steady_clock::now();
@@ -436,11 +414,8 @@ class Model {
       const Padding window(W, {W});
       const Padding lat = vae_latent_padding(window);
       const Index D = head_->latent_dim();
-      Matrix<Scalar> z(lat.rows(), D);
-      Rng rng(seed);
-      for (Index r = 0; r < lat.length(0); ++r)
-        for (Index d = 0; d < D; ++d) z(r, d) = static_cast<Scalar>(rng.normal());
-      zero_padding(z, lat);
+      Matrix<Scalar> z = Matrix<Scalar>::Zero(lat.rows(), D);
+      draw_start(z, lat, 0, seed);
       KnownLatent<Scalar> known{Matrix<Scalar>::Zero(lat.rows(), D), std::vector<std::uint8_t>(static_cast<size_t>(lat.rows()), 0)};
       const Index held = std::min(known_lat.length(0), lat.length(0)) - 1;
       for (Index r = 0; r < held; ++r) {
@@ -613,6 +588,37 @@ class Model {
 
  private:
   Model() = default;
+
+  // The generator of one call: the run's "flow" section with the call's steps and guidance scale, both checked;
+  // `who` names the caller in the errors.
+  Generator make_generator(const Options& opt, const char* who) const {
+    const int steps = opt.steps == 0 ? static_cast<int>(cfg_.flow.sample_steps) : opt.steps;
+    if (steps < 1)
+      throw ConfigError(std::string(who) + ": steps must be >= 1 (0 = the run's " +
+                        std::to_string(cfg_.flow.sample_steps) + "), got " + std::to_string(opt.steps));
+    const double scale = opt.cfg_scale.value_or(cfg_.flow.cfg_scale);
+    if (!(std::isfinite(scale) && scale >= 0))
+      throw ConfigError(std::string(who) + ": cfg_scale must be finite and >= 0, got " + std::to_string(scale));
+    return Traits::make(cfg_.flow, steps, scale);
+  }
+
+  // The words of `text` the text encoder reads as <unk> (none for encoders that cannot tell); a ConfigError
+  // from `who` when it knows none of them.
+  std::vector<std::string> unknown_words(const std::string& text, const char* who) const {
+    const auto c = coverage(text);
+    if (!c) return {};
+    if (c->knows_nothing()) throw ConfigError(std::string(who) + ": " + text::no_known_word_message(text, *c));
+    return c->unknown;
+  }
+
+  // Sample b's starting noise z0 on its valid latent rows, from Rng(seed) row by row: what FlowMatching::sample
+  // draws for a batch of one, so a request gives the same motion alone or in a batch (rows stay as they were
+  // elsewhere).
+  static void draw_start(Matrix<Scalar>& z, const Padding& lat, Index b, std::uint64_t seed) {
+    Rng rng(seed);
+    for (Index r = b * lat.time; r < b * lat.time + lat.length(b); ++r)
+      for (Index d = 0; d < z.cols(); ++d) z(r, d) = static_cast<Scalar>(rng.normal());
+  }
 
   void check_request(const Request& r) const {
     if (r.text.empty()) throw ConfigError("text is empty (expected a caption such as \"a person walks forward\")");
