@@ -14,6 +14,8 @@ import tempfile
 
 import numpy as np
 
+from joint_measures import facing_yaw, max_accel
+
 ap = argparse.ArgumentParser()
 ap.add_argument("--binary", required=True)
 ap.add_argument("--data-dir", required=True)
@@ -25,18 +27,6 @@ a = ap.parse_args()
 CLIPS = ["dataset-1_walk_normal_001", "dataset-1_walk_active_001", "dataset-1_run_normal_001"]
 PROMPTS = ["a person turns left", "a person turns right", "a person walks forward"]
 
-
-def yaw(j):
-    rh, lh, rs, ls = 2, 1, 17, 16
-    ax = (j[:, rh, 0] - j[:, lh, 0]) + (j[:, rs, 0] - j[:, ls, 0])
-    az = (j[:, rh, 2] - j[:, lh, 2]) + (j[:, rs, 2] - j[:, ls, 2])
-    return np.unwrap(np.arctan2(az, -ax))
-
-
-def accel(j, t):
-    return float(np.abs(j[t] - 2 * j[t - 1] + j[t - 2]).max())
-
-
 rows = []
 with tempfile.TemporaryDirectory() as tmp:
     for clip in CLIPS:
@@ -45,7 +35,7 @@ with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([a.binary, "convert", "--to", "joints", "--skeleton", "bandai", bvh, given_file], check=True)
         given = np.load(given_file)
         P = len(given)
-        clip_accel = max(accel(given.astype(np.float64), t) for t in range(2, P))
+        clip_accel = max(max_accel(given.astype(np.float64), t) for t in range(2, P))
         for text in PROMPTS:
             for seed in range(a.seeds):
                 out = os.path.join(tmp, "c.npy")
@@ -56,13 +46,13 @@ with tempfile.TemporaryDirectory() as tmp:
                 subprocess.run(cmd, check=True)
                 c = np.load(out)
                 c64 = c.astype(np.float64)
-                y = yaw(c64[P - 1:])
+                y = facing_yaw(c64[P - 1:])
                 y -= y[0]
                 rows.append({"clip": clip, "prefix_frames": P, "prompt": text, "seed": seed,
                              "prefix_kept_bit_for_bit": bool(np.array_equal(c[:P], given)),
                              "dominant_turn_deg": round(float(np.degrees(y[np.argmax(np.abs(y))])), 1),
-                             "seam_accel": round(accel(c64, P), 4), "clip_max_accel": round(clip_accel, 4),
-                             "seam_ratio": round(accel(c64, P) / clip_accel, 3)})
+                             "seam_accel": round(max_accel(c64, P), 4), "clip_max_accel": round(clip_accel, 4),
+                             "seam_ratio": round(max_accel(c64, P) / clip_accel, 3)})
 summary = {}
 for text in PROMPTS:
     turns = [r["dominant_turn_deg"] for r in rows if r["prompt"] == text]

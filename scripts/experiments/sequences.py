@@ -15,6 +15,8 @@ import tempfile
 
 import numpy as np
 
+from joint_measures import facing_yaw
+
 ap = argparse.ArgumentParser()
 ap.add_argument("--binary", required=True)
 ap.add_argument("--model", default=None)
@@ -36,13 +38,6 @@ def generate(segments, seed, out):
     return np.load(out).astype(np.float64)
 
 
-def yaw(j):
-    rh, lh, rs, ls = 2, 1, 17, 16
-    ax = (j[:, rh, 0] - j[:, lh, 0]) + (j[:, rs, 0] - j[:, ls, 0])
-    az = (j[:, rh, 2] - j[:, lh, 2]) + (j[:, rs, 2] - j[:, ls, 2])
-    return np.unwrap(np.arctan2(az, -ax))
-
-
 rows = []
 with tempfile.TemporaryDirectory() as tmp:
     out = os.path.join(tmp, "m.npy")
@@ -56,7 +51,7 @@ with tempfile.TemporaryDirectory() as tmp:
                          "max_accel": round(float(np.abs(j[2:] - 2 * j[1:-1] + j[:-2]).max()), 3)})
     for seed in range(a.seeds):
         j = generate([("a person walks forward", 5), ("a person walks backward", 5)], seed, out)
-        y = yaw(j)
+        y = facing_yaw(j)
         step = np.diff(j[:, 0, :], axis=0)
         along = step[:, 0] * np.sin(y[:-1]) + step[:, 2] * np.cos(y[:-1])
         rows.append({"sequence": "forward 5 s, backward 5 s", "seed": seed,
