@@ -2,7 +2,7 @@
 // stages written with the library's own savers), and the kinematic prompt checks on real Bandai-Namco clips.
 #include <catch2/catch.hpp>
 
-#include "fcm/eval/foot_skating.hpp"
+#include "fcm/eval/metrics.hpp"
 #include "fcm/eval/prompts.hpp"
 #include "fcm/io/checksums.hpp"
 #include "fcm/io/npy.hpp"
@@ -138,8 +138,20 @@ TEST_CASE("Model loads a run directory and generates motions of the asked length
     CHECK(g.seconds.text >= 0);
     CHECK(g.seconds.sampling > 0);
     CHECK(g.seconds.decoding > 0);
-    // The joints are the features' recovery (one joint frame per feature frame, facing +Z at frame 0).
-    CHECK((g.joints - motion::recover_from_ric(g.features)).cwiseAbs().maxCoeff() == 0.0);
+    // The joints are the features' recovery (one joint frame per feature frame, facing +Z at frame 0), with
+    // the foot clean-up: but for the knees, ankles and toes, moved only vertically, all by the same amount.
+    const Matrix<double> raw = motion::recover_from_ric(g.features);
+    const double dy = g.joints(0, 1) - raw(0, 1);
+    for (int k : {0, 1, 2, 3, 6, 9, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21}) {
+      CHECK(g.joints.col(3 * k) == raw.col(3 * k));
+      CHECK(g.joints.col(3 * k + 2) == raw.col(3 * k + 2));
+      CHECK(((g.joints.col(3 * k + 1) - raw.col(3 * k + 1)).array() - dy).abs().maxCoeff() < 1e-12);
+    }
+    GenerateOptions as_decoded;
+    as_decoded.feet.enabled = false;
+    const Generated d = m.generate("a person walks forward, then turns left", T, 1, as_decoded);
+    CHECK(d.features == g.features);
+    CHECK(d.joints == raw);
   }
 }
 
@@ -604,35 +616,20 @@ TEST_CASE("direction check tells real walks forward from walks backward", "[eval
   CHECK(eval::classify_direction(load_clip(2, "dataset-2_wave-left-hand_normal_001").joints).label == "none");
 }
 
-TEST_CASE("foot skating: real walking slides in a third to two fifths of its steps, standing in none", "[eval][skating]") {
+TEST_CASE("foot skating of real clips: walking slides in a tenth to a quarter of its steps, standing in none", "[eval][skating]") {
+  // eval::foot_skating_ratio (eval/metrics.hpp; its definition is tested in eval_metrics_test.cpp) on real
+  // clips through the feature pipeline, the floor at y = 0 as recover_from_ric places them.
   for (const char* name : {"dataset-1_walk_normal_001", "dataset-1_walk_normal_002", "dataset-1_walk_active_001",
                            "dataset-1_walk_active_002"}) {
     INFO(name);
     const double r = eval::foot_skating_ratio(load_clip(1, name).joints);
-    CHECK(r >= 0.15);
-    CHECK(r <= 0.45);
+    CHECK(r >= 0.08);
+    CHECK(r <= 0.25);
   }
   for (const char* name : {"dataset-1_bow_normal_001", "dataset-1_bye_normal_001"}) {
     INFO(name);
     CHECK(eval::foot_skating_ratio(load_clip(1, name).joints) <= 0.02);
   }
-  // The definition on a made-up motion: one toe sliding 3 cm per frame on the floor skates in every step;
-  // at 2 cm per frame, or 6 cm above the floor, in none; both rules are strict and the ground can be given.
-  Matrix<double> j = Matrix<double>::Zero(11, 66);
-  for (Index t = 0; t < 11; ++t) {
-    for (int k = 0; k < 22; ++k) j(t, 3 * k + 1) = 0.5;  // every joint half a metre up...
-    j(t, 3 * 10 + 1) = 0.0;                              // ...but the left toe, on the floor
-    j(t, 3 * 10) = 0.03 * static_cast<double>(t);
-  }
-  CHECK(eval::foot_skating_ratio(j) == 1.0);
-  Matrix<double> slow = j;
-  slow.col(30) *= 2.0 / 3.0;
-  CHECK(eval::foot_skating_ratio(slow) == 0.0);
-  Matrix<double> lifted = j;
-  lifted.col(31).array() = 0.06;
-  CHECK(eval::foot_skating_ratio(lifted) == 1.0);  // the ground is its own lowest joint: the toe is on it
-  CHECK(eval::foot_skating_ratio(lifted, {.ground = 0.0}) == 0.0);
-  CHECK_THROWS_WITH(eval::foot_skating_ratio(j.topRows(1)), Catch::Contains("joints must be [T >= 2, 66], got [1, 66]"));
 }
 
 TEST_CASE("prompt suite evaluation scores a generator per attribute", "[eval][prompts]") {
@@ -715,6 +712,79 @@ TEST_CASE("Model continues a real clip: its frames unchanged, the new ones joine
   // Through AnyModel, the same bits as the typed model.
   CHECK(AnyModel::load(shared_run().dir).continue_motion(walk.topRows(40), "a person turns left", 30, 3).joints ==
         m.continue_motion(walk.topRows(40), "a person turns left", 30, 3).joints);
+}
+
+TEST_CASE("Model in-betweens keyframes of a real clip: the keys' frames unchanged, the motion between them continuous",
+          "[model][control][inbetween]") {
+  const PaperOrbit m = PaperOrbit::load(shared_run().dir);  // window: 96 frames
+  const Matrix<double> walk = load_clip(1, "dataset-1_walk_normal_001").joints;
+  // A pose at frame 0, a 24-frame stretch at 40 (its latent rows held) and a pose at 89, all from the real walk
+  // (its frames 0, 60-83 and 120: the walk is faster than this timing asks, the model must fill in).
+  const std::vector<motion::KeySpan> keys = {{0, walk.topRows(1)}, {40, walk.middleRows(60, 24)}, {89, walk.middleRows(120, 1)}};
+  const auto accel = [](const Matrix<double>& j, Index t) { return (j.row(t) - 2 * j.row(t - 1) + j.row(t - 2)).cwiseAbs().maxCoeff(); };
+  double clip_accel = 0;
+  for (Index t = 2; t < walk.rows(); ++t) clip_accel = std::max(clip_accel, accel(walk, t));
+  for (const bool hold : {true, false}) {
+    INFO("hold_latent " << hold);
+    InbetweenOptions ib;
+    ib.hold_latent = hold;
+    const Generated g = m.inbetween(keys, "a person walks forward", 96, 5, {}, ib);
+    GenerateOptions decoded_feet;
+    decoded_feet.feet.enabled = false;
+    const Generated raw = m.inbetween(keys, "a person walks forward", 96, 5, decoded_feet, ib);
+    REQUIRE(g.joints.rows() == 96);
+    CHECK(g.features.rows() == 96);
+    CHECK(g.joints.allFinite());
+    for (const motion::KeySpan& k : keys) CHECK(g.joints.middleRows(k.frame, k.joints.rows()) == k.joints);  // bit for bit
+    // Continuous into and out of every key: no frame-to-frame velocity change above 1.5x the real walk's own
+    // largest (measured 1.1x) before the foot clean-up, whose locks (this tiny model's contact channels say
+    // "planted" all the time) add their own (docs/control.md); after it, the keys are still the keys.
+    for (const motion::KeySpan& k : keys) CHECK(raw.joints.middleRows(k.frame, k.joints.rows()) == k.joints);
+    double worst = 0;
+    Index at = 0;
+    for (Index t = 2; t < 96; ++t)
+      if (accel(raw.joints, t) > worst) worst = accel(raw.joints, t), at = t;
+    INFO("largest velocity change " << worst << " m/frame^2 at frame " << at << ", the walk's " << clip_accel);
+    CHECK(worst <= 1.5 * clip_accel);
+    CHECK(m.inbetween(keys, "a person walks forward", 96, 5, {}, ib).joints == g.joints);
+  }
+  CHECK((m.inbetween(keys, "a person walks forward", 96, 5).joints - m.inbetween(keys, "a person walks forward", 96, 5, {}, {8, false, {}}).joints)
+            .cwiseAbs()
+            .maxCoeff() > 1e-4);  // holding the keys' latent rows changes what the model makes
+  CHECK_THROWS_WITH(m.inbetween({{0, walk.topRows(1)}, {0, walk.topRows(1)}}, "a person walks", 96, 0),
+                    Catch::Contains("keyframe 1 (at frame 0) overlaps keyframe 0"));
+  CHECK_THROWS_WITH(m.inbetween({{90, walk.topRows(7)}}, "a person walks", 96, 0),
+                    Catch::Contains("keyframe 0 (at frame 90) with 7 frames does not fit in the motion's 96 frames"));
+  CHECK_THROWS_WITH(m.inbetween({}, "a person walks", 96, 0), Catch::Contains("no keyframes"));
+  CHECK_THROWS_WITH(m.inbetween(keys, "a person walks", 97, 0), Catch::Contains("outside the model's range [4, 96]"));
+  CHECK(AnyModel::load(shared_run().dir).inbetween(keys, "a person turns left", 96, 3).joints ==
+        m.inbetween(keys, "a person turns left", 96, 3).joints);
+}
+
+TEST_CASE("Model edits part of a real clip: the frames and joints outside the edit unchanged", "[model][control][edit]") {
+  const PaperOrbit m = PaperOrbit::load(shared_run().dir);  // window: 96 frames
+  const Matrix<double> walk = load_clip(1, "dataset-1_walk_normal_001").joints;  // 129 frames
+  REQUIRE(walk.rows() == 129);
+  const motion::JointMask upper = motion::parse_joint_set("upper"), lower = motion::parse_joint_set("lower");
+  for (const auto& [first, last] : {std::pair<Index, Index>{0, 20}, {50, 90}, {100, 128}}) {  // start, middle, end
+    INFO("edit [" << first << ", " << last << "]");
+    const Generated g = m.edit(walk, first, last, upper, "a person waves both hands", 2);
+    REQUIRE(g.joints.rows() == walk.rows());
+    CHECK(g.joints.topRows(first) == walk.topRows(first));  // bit for bit
+    CHECK(g.joints.bottomRows(walk.rows() - last - 1) == walk.bottomRows(walk.rows() - last - 1));
+    for (int j : {0, 1, 2, 4, 5, 7, 8, 10, 11}) CHECK(g.joints.middleCols(3 * j, 3) == walk.middleCols(3 * j, 3));
+    CHECK((g.joints - walk).cwiseAbs().maxCoeff() > 1e-3);  // the edit did something
+    CHECK(m.edit(walk, first, last, upper, "a person waves both hands", 2).joints == g.joints);
+    // The legs, edited whole with the feet cleaned: the upper body and the frames outside stay.
+    const Generated l = m.edit(walk, first, last, lower, "a person kicks", 2);
+    CHECK(l.joints.topRows(first) == walk.topRows(first));
+    for (int j : {0, 3, 6, 9, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21}) CHECK(l.joints.middleCols(3 * j, 3) == walk.middleCols(3 * j, 3));
+  }
+  CHECK_THROWS_WITH(m.edit(walk, 100, 129, upper, "a person waves", 0), Catch::Contains("is not inside the motion's frames [0, 128]"));
+  CHECK_THROWS_WITH(m.edit(walk, 0, 99, upper, "a person waves", 0), Catch::Contains("more than the model's window of 96"));
+  CHECK_THROWS_WITH(m.edit(walk, 0, 20, motion::JointMask{}, "a person waves", 0), Catch::Contains("no joint to edit"));
+  CHECK(AnyModel::load(shared_run().dir).edit(walk, 50, 90, upper, "a person waves", 1).joints ==
+        m.edit(walk, 50, 90, upper, "a person waves", 1).joints);
 }
 
 TEST_CASE("Model makes one long motion of several prompts, each part continuing the last", "[model][control]") {

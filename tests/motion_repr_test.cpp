@@ -3,7 +3,10 @@
 // pipelines use: its load, feat_bias and in-place forms are tested here), and the gradient of
 // the differentiable features -> joints map.
 #include <fcm/io/npy.hpp>
+#include <fcm/eval/metrics.hpp>
+#include <fcm/motion/edit.hpp>
 #include <fcm/motion/features.hpp>
+#include <fcm/motion/foot_contact.hpp>
 #include <fcm/motion/quaternion.hpp>
 #include <fcm/motion/recover.hpp>
 #include <fcm/motion/skeleton.hpp>
@@ -14,6 +17,7 @@
 
 #include <catch2/catch.hpp>
 
+#include <array>
 #include <cmath>
 #include <filesystem>
 #include <limits>
@@ -337,6 +341,283 @@ TEST_CASE("continue_after keeps the given frames and undoes where the generated 
 
   CHECK_THROWS_WITH(fm::continue_after(Matrix<double>::Zero(3, 65), generated), Catch::Contains("joints must be [T, 66]"));
   CHECK_THROWS_WITH(fm::continue_after(joints, given), Catch::Contains("needs 1 <= given frames <= generated frames, got 68 and 30"));
+}
+
+namespace {
+
+// A real walk as the model hands one over: golden features -> recover_from_ric (the floor at y = 0), and its
+// contact channels. Legs: hip, knee, ankle, toe.
+struct RealWalk {
+  Matrix<double> features, joints, contacts;
+};
+RealWalk real_walk() {
+  RealWalk w;
+  w.features = load_rows(golden() / (kDebugClip + ".features.npy"), {67, 263});
+  w.joints = fm::recover_from_ric(w.features);
+  w.contacts = fm::contact_channels(w.features);
+  return w;
+}
+constexpr std::array<std::array<int, 4>, 2> kLegChains = {{{1, 4, 7, 10}, {2, 5, 8, 11}}};
+
+Eigen::Vector3d at(const Matrix<double>& j, Index t, int k) { return j.block(t, 3 * k, 1, 3).transpose(); }
+
+// Frames of foot `leg` (0 left, 1 right) that the clean-up plants: channel > 0.5 and toe below 8 cm, gaps of
+// at most two frames filled.
+std::vector<bool> planted_frames(const Matrix<double>& j, const Matrix<double>& c, int leg) {
+  std::vector<bool> on(static_cast<size_t>(j.rows()));
+  for (Index t = 0; t < j.rows(); ++t) on[static_cast<size_t>(t)] = c(t, 2 * leg + 1) > 0.5 && j(t, 3 * kLegChains[leg][3] + 1) < 0.08;
+  // gaps of one or two frames are filled
+  for (Index t = 1; t + 1 < j.rows(); ++t) {
+    if (on[static_cast<size_t>(t)] || !on[static_cast<size_t>(t - 1)]) continue;
+    Index e = t;
+    while (e < j.rows() && !on[static_cast<size_t>(e)]) ++e;
+    if (e < j.rows() && e - t <= 2)
+      for (Index u = t; u < e; ++u) on[static_cast<size_t>(u)] = true;
+  }
+  return on;
+}
+
+// Whether leg `leg` of frame t of `j` reaches the ankle position that puts its toe at `lock`.
+bool reaches(const Matrix<double>& j, Index t, int leg, const Eigen::Vector3d& lock) {
+  const auto [hip, knee, ankle, toe] = kLegChains[static_cast<size_t>(leg)];
+  const Eigen::Vector3d target = at(j, t, ankle) + (lock - at(j, t, toe));
+  return (target - at(j, t, hip)).norm() < (at(j, t, knee) - at(j, t, hip)).norm() + (at(j, t, ankle) - at(j, t, knee)).norm() - 1e-6;
+}
+
+}  // namespace
+
+TEST_CASE("lock_feet holds every planted toe still on the floor, moves only knees, ankles and toes, keeps bone lengths",
+          "[motion][control][feet]") {
+  // The real walk with its whole body swaying 4 cm sideways (period 6.3 frames, up to 4 cm per frame):
+  // planted toes slide.
+  const RealWalk w = real_walk();
+  Matrix<double> sway = w.joints;
+  for (Index t = 0; t < sway.rows(); ++t)
+    for (int k = 0; k < fm::kNumJoints; ++k) sway(t, 3 * k) += 0.04 * std::sin(static_cast<double>(t));
+  fm::FootCleanupOptions opt;
+  opt.swing_clearance = 0;  // locking alone here
+  const Matrix<double> out = fm::lock_feet(sway, w.contacts, 0.0, opt);
+  REQUIRE(out.rows() == sway.rows());
+
+  std::set<int> legs;
+  for (const auto& chain : kLegChains) legs.insert({chain[1], chain[2], chain[3]});
+  for (int k = 0; k < fm::kNumJoints; ++k)
+    if (!legs.count(k)) CHECK(out.middleCols(3 * k, 3) == sway.middleCols(3 * k, 3));  // bit for bit
+  Index reached = 0, straight = 0;
+  for (int leg = 0; leg < 2; ++leg) {
+    const auto [hip, knee, ankle, toe] = kLegChains[static_cast<size_t>(leg)];
+    for (Index t = 0; t < out.rows(); ++t) {
+      CHECK(std::abs((at(out, t, knee) - at(out, t, hip)).norm() - (at(sway, t, knee) - at(sway, t, hip)).norm()) < 1e-9);
+      CHECK(std::abs((at(out, t, ankle) - at(out, t, knee)).norm() - (at(sway, t, ankle) - at(sway, t, knee)).norm()) < 1e-9);
+      CHECK((at(out, t, toe) - at(out, t, ankle) - (at(sway, t, toe) - at(sway, t, ankle))).norm() < 1e-12);
+    }
+    // Every planting: the toe at its mean position, on the floor, where the leg reaches it;
+    // where it does not, the leg is straight and the toe nearer to it than it was.
+    const std::vector<bool> on = planted_frames(sway, w.contacts, leg);
+    for (Index a = 0; a < out.rows(); ++a) {
+      if (!on[static_cast<size_t>(a)] || (a > 0 && on[static_cast<size_t>(a - 1)])) continue;
+      Index b = a;
+      while (b + 1 < out.rows() && on[static_cast<size_t>(b + 1)]) ++b;
+      Eigen::Vector3d lock = Eigen::Vector3d::Zero();  // the planting's mean position, on the floor
+      for (Index t = a; t <= b; ++t) lock += at(sway, t, toe);
+      lock /= static_cast<double>(b - a + 1);
+      lock.y() = 0;
+      for (Index t = a; t <= b; ++t) {
+        INFO("leg " << leg << " frame " << t);
+        const double leg_length = (at(sway, t, knee) - at(sway, t, hip)).norm() + (at(sway, t, ankle) - at(sway, t, knee)).norm();
+        if (reaches(sway, t, leg, lock)) {
+          CHECK((at(out, t, toe) - lock).norm() < 1e-9);
+          ++reached;
+        } else {
+          CHECK((at(out, t, ankle) - at(out, t, hip)).norm() > leg_length - 1e-6);
+          CHECK((at(out, t, toe) - lock).norm() < (at(sway, t, toe) - lock).norm());
+          ++straight;
+        }
+      }
+    }
+  }
+  // Both feet, much of the clip: the checks above are not empty. (Walking stands on a nearly straight leg,
+  // so a 4 cm sway of the hips puts some frames at a planting's ends out of its reach: 11 of 81 here.)
+  INFO("planted frames reached " << reached << ", out of reach " << straight);
+  CHECK(reached >= 40);
+  // The measure (eval/metrics.hpp): the sway makes the real walk skate; locked, it skates no more than the walk.
+  const double real = fcm::eval::foot_skating_ratio(w.joints), swaying = fcm::eval::foot_skating_ratio(sway),
+               locked = fcm::eval::foot_skating_ratio(out);
+  INFO("skating: real " << real << ", swaying " << swaying << ", locked " << locked);
+  CHECK(swaying > real + 0.2);
+  CHECK(locked < swaying - 0.2);
+  // Nothing planted: nothing moves.
+  CHECK(fm::lock_feet(sway, Matrix<double>::Zero(sway.rows(), 4), 0.0, opt) == sway);
+}
+
+TEST_CASE("lock_feet keeps the rows before first_free and holds a planting that runs across them", "[motion][control][feet]") {
+  const RealWalk w = real_walk();
+  Matrix<double> sway = w.joints;
+  for (Index t = 0; t < sway.rows(); ++t)
+    for (int k = 0; k < fm::kNumJoints; ++k) sway(t, 3 * k + 2) += 0.04 * std::sin(static_cast<double>(t));
+  for (Index first_free : {Index(10), Index(25), Index(40)}) {
+    INFO("first_free " << first_free);
+    const Matrix<double> out = fm::lock_feet(sway, w.contacts, 0.0, {}, first_free);
+    CHECK(out.topRows(first_free) == sway.topRows(first_free));
+    Index across = 0;
+    for (int leg = 0; leg < 2; ++leg) {
+      const int toe = kLegChains[static_cast<size_t>(leg)][3];
+      const std::vector<bool> on = planted_frames(sway, w.contacts, leg);
+      if (!on[static_cast<size_t>(first_free - 1)]) continue;
+      // Held where the kept frame has the toe: exactly from blend_frames (6) after it, nearer before that.
+      const Eigen::Vector3d kept = at(sway, first_free - 1, toe);
+      for (Index t = first_free; t < out.rows() && on[static_cast<size_t>(t)]; ++t, ++across)
+        if (t >= first_free - 1 + 6 && reaches(sway, t, leg, kept))
+          CHECK((at(out, t, toe) - kept).norm() < 1e-9);
+        else
+          CHECK((at(out, t, toe) - kept).norm() <= (at(sway, t, toe) - kept).norm() + 1e-12);
+    }
+    if (first_free == 25) CHECK(across > 0);  // a planting runs across frame 24 of this walk
+  }
+  CHECK_THROWS_WITH(fm::lock_feet(sway, w.contacts, 0.0, {}, sway.rows() + 1), Catch::Contains("first_free 68 outside [0, 67]"));
+}
+
+TEST_CASE("swing clearance lifts a shuffling step to the clearance and leaves high steps alone", "[motion][control][feet]") {
+  const RealWalk w = real_walk();
+  // Shuffle: every toe and ankle no higher than 3 cm (the legs' lengths change: this is only the input).
+  Matrix<double> shuffle = w.joints;
+  for (Index t = 0; t < shuffle.rows(); ++t)
+    for (int k : {7, 8, 10, 11}) shuffle(t, 3 * k + 1) = std::min(shuffle(t, 3 * k + 1), 0.03);
+  fm::FootCleanupOptions opt;
+  opt.swing_clearance = 0.09;
+  const Matrix<double> out = fm::lock_feet(shuffle, w.contacts, 0.0, opt);
+  opt.swing_clearance = 0;
+  const Matrix<double> no_lift = fm::lock_feet(shuffle, w.contacts, 0.0, opt);
+  Index steps = 0;
+  for (int leg = 0; leg < 2; ++leg) {
+    const int toe = kLegChains[static_cast<size_t>(leg)][3];
+    const std::vector<bool> on = planted_frames(shuffle, w.contacts, leg);
+    for (Index b = 0; b + 1 < out.rows(); ++b) {
+      if (!on[static_cast<size_t>(b)] || on[static_cast<size_t>(b + 1)]) continue;  // b: a planting's last frame
+      Index a = b + 1;
+      while (a < out.rows() && !on[static_cast<size_t>(a)]) ++a;
+      if (a == out.rows() || a - b < 2) continue;
+      double peak = -1, unlifted = -1;
+      for (Index t = b + 1; t < a; ++t) {
+        peak = std::max(peak, out(t, 3 * toe + 1));
+        unlifted = std::max(unlifted, no_lift(t, 3 * toe + 1));
+      }
+      INFO("leg " << leg << " swing " << b << ".." << a);
+      CHECK(unlifted < 0.05);  // without the lift the step shuffles...
+      CHECK(peak > 0.09 - 1e-9);  // ...with it, it clears the floor by 9 cm
+      ++steps;
+    }
+  }
+  CHECK(steps >= 2);
+}
+
+TEST_CASE("clean_feet stands planted toes on the floor; the options and shapes are checked", "[motion][control][feet]") {
+  const RealWalk w = real_walk();
+  fm::FootCleanupOptions all_planted;
+  all_planted.contact_height = 1.0;
+  const double own = fm::align_floor_shift(w.joints, w.contacts, 0.0, all_planted);
+  CHECK(std::abs(own) < 0.01);  // a real walk's planted toes are on its floor already
+  Matrix<double> raised = w.joints;
+  for (int k = 0; k < fm::kNumJoints; ++k) raised.col(3 * k + 1).array() += 0.03;
+  fm::FootCleanupOptions opt;
+  opt.swing_clearance = 0;
+  opt.contact_height = 1.0;  // the same toes planted at either height
+  CHECK(std::abs(fm::align_floor_shift(raised, w.contacts, 0.0, opt) - (own + 0.03)) < 1e-12);
+  const Matrix<double> cleaned = fm::clean_feet(raised, w.contacts, 0.0, opt);
+  // Standing on the floor again: the pelvis where the real walk has it, less its own small offset.
+  CHECK(max_abs_diff(cleaned.col(1), (w.joints.col(1).array() - own).matrix()) < 1e-12);
+
+  CHECK_THROWS_WITH(fm::contact_channels(Matrix<double>::Zero(5, 262)), Catch::Contains("[T, 263] or contacts [T, 4], got [5, 262]"));
+  CHECK_THROWS_WITH(fm::lock_feet(w.joints, w.contacts.topRows(5), 0.0), Catch::Contains("contacts must be [T, 4] for joints of 67 frames"));
+  opt.contact_height = 0;
+  CHECK_THROWS_WITH(fm::clean_feet(w.joints, w.contacts, 0.0, opt), Catch::Contains("contact_height > 0"));
+}
+
+TEST_CASE("reach_keyframes gives the keys bit for bit and undoes where the generated motion stands and faces",
+          "[motion][control][inbetween]") {
+  // Keys from a real walk-and-turn; "generated" = the same walk turned by -0.8 rad, moved and on y = 0: the
+  // result must be the walk again everywhere, the key rows bit for bit.
+  const Matrix<double> walk = load_rows(golden() / "dataset-2_walk-turn-left_normal_001.joints.npy", {68, 22, 3});
+  const double floor = fm::floor_height(walk);
+  const auto q = fm::from_axis_angle<double>({0, 1, 0}, -0.8);
+  Matrix<double> generated(walk.rows(), walk.cols());
+  for (Index t = 0; t < walk.rows(); ++t)
+    for (int j = 0; j < fm::kNumJoints; ++j) {
+      const fm::Vec3<double> p = fm::rotate(q, fm::Vec3<double>(walk(t, 3 * j), walk(t, 3 * j + 1), walk(t, 3 * j + 2)));
+      generated.block(t, 3 * j, 1, 3) << p.x() + 2.5, p.y() - floor, p.z() - 1.0;
+    }
+  const std::vector<fm::KeySpan> keys = {{5, walk.middleRows(5, 1)}, {30, walk.middleRows(30, 6)}, {67, walk.middleRows(67, 1)}};
+  const Matrix<double> out = fm::reach_keyframes(generated, keys, 8, floor);
+  CHECK(max_abs_diff(out, walk) < 1e-9);
+  for (const fm::KeySpan& k : keys) CHECK(out.middleRows(k.frame, k.joints.rows()) == k.joints);
+
+  // Keys the motion does not pass through: a pose 1 m to the side, turned by 90 degrees, at frame 40.
+  Matrix<double> moved = walk.middleRows(40, 1);
+  const auto quarter = fm::from_axis_angle<double>({0, 1, 0}, std::numbers::pi / 2);
+  for (int j = 0; j < fm::kNumJoints; ++j) {
+    const fm::Vec3<double> p = fm::rotate(quarter, fm::Vec3<double>(moved(0, 3 * j) - walk(40, 0), moved(0, 3 * j + 1), moved(0, 3 * j + 2) - walk(40, 2)));
+    moved.block(0, 3 * j, 1, 3) << p.x() + walk(40, 0) + 1.0, p.y(), p.z() + walk(40, 2);
+  }
+  const std::vector<fm::KeySpan> far = {{5, walk.middleRows(5, 1)}, {40, moved}};
+  const Matrix<double> bent = fm::reach_keyframes(generated, far, 8, floor);
+  CHECK(bent.row(40) == moved.row(0));
+  CHECK(std::abs(std::remainder(fm::facing_yaw(bent, 40) - fm::facing_yaw(moved, 0), 2 * std::numbers::pi)) < 1e-9);
+  // the path bends towards the key: the root's steps change smoothly (no step 3x the walk's largest)
+  double walk_step = 0, bent_step = 0;
+  for (Index t = 1; t < walk.rows(); ++t) {
+    walk_step = std::max(walk_step, (walk.row(t) - walk.row(t - 1)).cwiseAbs().maxCoeff());
+    bent_step = std::max(bent_step, (bent.row(t) - bent.row(t - 1)).cwiseAbs().maxCoeff());
+  }
+  INFO("largest step: walk " << walk_step << ", in-between " << bent_step);
+  CHECK(bent_step < 3 * walk_step);
+
+  CHECK_THROWS_WITH(fm::reach_keyframes(generated, {{60, walk.topRows(9)}}), Catch::Contains("does not fit in the motion's 68 frames"));
+  CHECK_THROWS_WITH(fm::reach_keyframes(generated, {{10, walk.topRows(5)}, {12, walk.topRows(1)}}),
+                    Catch::Contains("keyframe 1 (at frame 12) overlaps keyframe 0 (which covers [10, 15)"));
+  CHECK_THROWS_WITH(fm::reach_keyframes(generated, {{10, walk.leftCols(63)}}), Catch::Contains("must be joints [n >= 1, 66]"));
+}
+
+TEST_CASE("transfer_joints edits only the chosen joints over the chosen frames, with the clip's bone lengths",
+          "[motion][control][edit]") {
+  // The user's clip: a real walk-and-turn. The "generated" one: a real right-hand wave, turned by 1 rad and
+  // moved: over frames [20, 50] the upper body is to take the wave's bone directions in the walk's facing.
+  const Matrix<double> walk = load_rows(golden() / "dataset-2_walk-turn-left_normal_001.joints.npy", {68, 22, 3});
+  const Matrix<double> wave_clip = load_rows(golden() / "dataset-2_wave-right-hand_normal_001.joints.npy", {125, 22, 3});
+  const auto q = fm::from_axis_angle<double>({0, 1, 0}, 1.0);
+  Matrix<double> wave(68, 66);
+  for (Index t = 0; t < 68; ++t)
+    for (int j = 0; j < fm::kNumJoints; ++j)
+      wave.block(t, 3 * j, 1, 3) =
+          (fm::rotate(q, fm::Vec3<double>(wave_clip.row(t + 40).segment(3 * j, 3).transpose())) + fm::Vec3<double>(3.0, 0.1, -2.0)).transpose();
+  const fm::JointMask upper = fm::parse_joint_set("upper");
+  const Matrix<double> out = fm::transfer_joints(walk, wave, 20, 50, upper, 6);
+  CHECK(out.topRows(20) == walk.topRows(20));  // bit for bit
+  CHECK(out.bottomRows(17) == walk.bottomRows(17));
+  for (int j : {0, 1, 2, 4, 5, 7, 8, 10, 11}) CHECK(out.middleCols(3 * j, 3) == walk.middleCols(3 * j, 3));  // the lower body
+  for (Index t = 20; t <= 50; ++t)
+    for (int j = 1; j < fm::kNumJoints; ++j) {
+      const int p = fm::kParents[static_cast<size_t>(j)];
+      const Eigen::Vector3d bone = at(out, t, j) - at(out, t, p), own = at(walk, t, j) - at(walk, t, p);
+      CHECK(std::abs(bone.norm() - own.norm()) < 1e-9);
+      if (t >= 27 && t <= 43 && upper[static_cast<size_t>(j)]) {  // past the 6-frame ramps: the wave's direction
+        const double yaw = fm::facing_yaw(walk, t) - fm::facing_yaw(wave, t);
+        const Eigen::Vector3d g = at(wave, t, j) - at(wave, t, p);
+        const Eigen::Vector3d turned(std::cos(yaw) * g.x() + std::sin(yaw) * g.z(), g.y(), -std::sin(yaw) * g.x() + std::cos(yaw) * g.z());
+        CHECK((bone.normalized() - turned.normalized()).norm() < 1e-9);
+      }
+    }
+  // The right wrist is raised by the edit (the wave), the left one is not much.
+  CHECK(out(35, 3 * 21 + 1) > walk(35, 3 * 21 + 1) + 0.2);
+
+  const fm::JointMask some = fm::parse_joint_set("left_arm, head,5");
+  for (int j = 0; j < fm::kNumJoints; ++j) CHECK(some[static_cast<size_t>(j)] == (j == 13 || j == 16 || j == 18 || j == 20 || j == 12 || j == 15 || j == 5));
+  const fm::JointMask lower = fm::parse_joint_set("lower");
+  CHECK(std::count(lower.begin(), lower.end(), true) == 8);
+  CHECK_THROWS_WITH(fm::parse_joint_set("upper,lefthand"), Catch::Contains("unknown joint or set 'lefthand'") && Catch::Contains("left_elbow"));
+  CHECK_THROWS_WITH(fm::parse_joint_set("pelvis"), Catch::Contains("the pelvis cannot be edited"));
+  CHECK_THROWS_WITH(fm::parse_joint_set("0"), Catch::Contains("outside 1-21"));
+  CHECK_THROWS_WITH(fm::parse_joint_set(" , "), Catch::Contains("names no joint"));
+  CHECK_THROWS_WITH(fm::transfer_joints(walk, wave, 60, 70, upper), Catch::Contains("is not inside the motion's frames [0, 67]"));
 }
 
 TEST_CASE("joints_to_features and recover_from_ric reject bad input with a clear message", "[motion]") {

@@ -164,6 +164,8 @@ struct EvaluateGenerationArgs {
   std::optional<double> cfg_scale;
   Index mm_captions = 100, mm_repeats = 30, batch = 32, max_entries = 0;
   bool quiet = false;
+  bool raw_feet = false;             // the decoder's joints, without the foot clean-up
+  bool features_from_joints = false;  // learned metrics on features made from the (cleaned) joints
 };
 
 struct RowAccumulator {
@@ -285,6 +287,7 @@ void run_evaluate_generation(const EvaluateGenerationArgs& a) {
   fcm::GenerateOptions gen_opt;
   gen_opt.steps = a.steps;
   gen_opt.cfg_scale = a.cfg_scale;
+  gen_opt.feet.enabled = !a.raw_feet;
   RowAccumulator real_row, gen_row;
   double generation_seconds = 0;
   Index generated = 0;
@@ -308,6 +311,13 @@ void run_evaluate_generation(const EvaluateGenerationArgs& a) {
                                                     req.begin() + static_cast<std::ptrdiff_t>(std::min(req.size(), i + static_cast<size_t>(a.batch))));
       for (fcm::Generated& g : model.generate_batch(chunk, gen_opt)) {
         require_finite(g.features, "generated features of '" + g.caption + "'");
+        if (a.features_from_joints) {
+          // As the real motions' features are made (the clip's own first frame as the skeleton, as
+          // Model::continue_motion does): what the evaluator sees is then the joints the user gets.
+          Matrix<double> pose0(motion::kNumJoints, 3);
+          for (int k = 0; k < motion::kNumJoints; ++k) pose0.row(k) = g.joints.row(0).segment(3 * k, 3);
+          g.features = motion::joints_to_features(g.joints, pose0);
+        }
         features.push_back(std::move(g.features));
         joints.push_back(std::move(g.joints));
       }
@@ -420,7 +430,9 @@ void run_evaluate_generation(const EvaluateGenerationArgs& a) {
                       {"kernel", fcm::kernel_name(model.kernel())},
                       {"steps", a.steps},
                       {"solver", a.solver},
-                      {"cfg_scale", a.cfg_scale ? nlohmann::json(*a.cfg_scale) : nlohmann::json(nullptr)}};
+                      {"cfg_scale", a.cfg_scale ? nlohmann::json(*a.cfg_scale) : nlohmann::json(nullptr)},
+                      {"foot_cleanup", !a.raw_feet},
+                      {"features_from_joints", a.features_from_joints}};
   if (!a.json.empty()) write_text(a.json, j.dump(1) + "\n");
   auto line = [&](const char* name, const nlohmann::json& row) {
     std::printf("%-10s FID %.3f±%.3f  R@1 %.3f±%.3f  R@2 %.3f±%.3f  R@3 %.3f±%.3f  MM-Dist %.3f±%.3f  Diversity %.3f±%.3f",
@@ -476,6 +488,10 @@ void add_evaluate_generation(CLI::App& app) {
   cmd->add_option("--batch", a->batch, "R-precision batch (default 32, the protocol's)")->check(CLI::PositiveNumber);
   cmd->add_option("--max-entries", a->max_entries, "at most N entries per draw of the split (smoke runs)")
       ->check(CLI::NonNegativeNumber);
+  cmd->add_flag("--raw-feet", a->raw_feet, "generated joints without the foot clean-up (docs/control.md)");
+  cmd->add_flag("--features-from-joints", a->features_from_joints,
+                "FID, R-precision, ... on features made from the generated joints (after the clean-up unless "
+                "--raw-feet) instead of the decoder's features");
   cmd->add_flag("--quiet", a->quiet, "no progress on stderr");
   cmd->callback([a] { run_evaluate_generation(*a); });
 }

@@ -19,6 +19,10 @@
 // timing line.
 // --prefix FILE [--skeleton S] [--blend N] continues the motion in FILE (fcm::Model::continue_motion,
 // docs/control.md): each output holds FILE's frames unchanged, then --seconds / --frames new ones (default 3 s).
+// --keyframe FILE[#FRAME]@SECONDS (repeated) makes a motion of --seconds that passes through the keyframes
+// (fcm::Model::inbetween): FILE's motion (or only its frame FRAME) at SECONDS, its frames unchanged.
+// --edit FILE [--edit-joints SET] [--edit-range A:B] regenerates the joints of SET (default upper) over
+// seconds [A, B] of FILE's motion to follow --text (fcm::Model::edit); the rest of FILE is kept bit for bit.
 // --segment TEXT SECONDS (repeated, instead of --text) makes one long motion of those parts in order, each
 // continuing the last (fcm::Model::generate_sequence); its length has no limit.
 // --model defaults to FCM_DEFAULT_MODEL_DIR (set by the build; "models/flowcomotion-small" otherwise).
@@ -122,16 +126,54 @@ struct GenerateArgs {
   std::string precision = "fp32";
   bool features = false;
   bool quiet = false;
+  bool raw_feet = false;
   std::vector<std::string> out;
   // --segment TEXT SECONDS ...: one long motion. The seconds are read here, not by CLI11 (its pair-of-number
   // conversion trips GCC 12's -Wmaybe-uninitialized), so that a bad number names its segment.
   std::vector<std::pair<std::string, std::string>> segments;
   std::optional<std::string> prefix;    // --prefix FILE: continue this motion (docs/control.md)
-  std::optional<std::string> skeleton;  // of a .bvh prefix
+  std::optional<std::string> skeleton;  // of a .bvh prefix or keyframe
+  std::vector<std::string> keyframes;   // --keyframe FILE[#FRAME]@SECONDS
+  std::optional<std::string> edit;      // --edit FILE: regenerate part of this motion
+  std::string edit_joints = "upper";
+  std::optional<std::string> edit_range;  // A:B seconds
   Index blend = 8;
 };
 
 // The SECONDS of --segment number i + 1, as a number.
+// --keyframe FILE[#FRAME]@SECONDS -> the motion (all of FILE, or its frame FRAME) at frame round(SECONDS * 20).
+struct KeyframeArg {
+  std::string file;
+  std::optional<Index> frame;
+  double seconds = 0;
+};
+KeyframeArg parse_keyframe(const std::string& arg) {
+  const auto bad = [&](const std::string& why) {
+    return UsageError("--keyframe " + arg + ": " + why + " (expected FILE@SECONDS or FILE#FRAME@SECONDS, e.g. "
+                      "--keyframe pose.bvh@2.5 or --keyframe walk.bvh#40@2.5)");
+  };
+  const size_t at = arg.rfind('@');
+  if (at == std::string::npos || at == 0) throw bad("no @SECONDS");
+  KeyframeArg k;
+  const std::string when = arg.substr(at + 1);
+  const auto [end, ec] = std::from_chars(when.data(), when.data() + when.size(), k.seconds);
+  if (when.empty() || ec != std::errc() || end != when.data() + when.size() || !std::isfinite(k.seconds))
+    throw bad("'" + when + "' is not a number of seconds");
+  if (k.seconds < 0) throw bad("the time must be >= 0");
+  k.file = arg.substr(0, at);
+  const size_t hash = k.file.rfind('#');
+  if (hash != std::string::npos) {
+    const std::string n = k.file.substr(hash + 1);
+    Index f = 0;
+    const auto [e2, ec2] = std::from_chars(n.data(), n.data() + n.size(), f);
+    if (n.empty() || ec2 != std::errc() || e2 != n.data() + n.size() || f < 0) throw bad("'#" + n + "' is not a frame number");
+    k.frame = f;
+    k.file = k.file.substr(0, hash);
+  }
+  if (k.file.empty()) throw bad("no file");
+  return k;
+}
+
 double segment_seconds(size_t i, const std::pair<std::string, std::string>& segment) {
   const std::string& v = segment.second;
   double secs = 0;
@@ -157,7 +199,24 @@ void run_generate(const GenerateArgs& a) {
   if (a.prefix && a.features)
     throw UsageError("--features does not apply with --prefix: the output is joints joined onto the prefix's "
                      "(write .npy joints, .bvh or .html)");
-  if (a.skeleton && !a.prefix) throw UsageError("--skeleton applies to a .bvh --prefix only");
+  if (a.skeleton && !a.prefix && a.keyframes.empty() && !a.edit)
+    throw UsageError("--skeleton applies to a .bvh --prefix, --keyframe or --edit only");
+  if (!a.edit && (a.edit_range || a.edit_joints != "upper"))
+    throw UsageError("--edit-joints and --edit-range apply with --edit FILE only");
+  if (a.edit) {
+    if (a.prefix || !a.keyframes.empty() || !a.segments.empty())
+      throw UsageError("--edit cannot be combined with --prefix, --keyframe or --segment");
+    if (a.seconds || a.frames) throw UsageError("--seconds / --frames do not apply with --edit (the motion keeps its length)");
+    if (a.features)
+      throw UsageError("--features does not apply with --edit: the output is the edited joints (write .npy joints, .bvh or .html)");
+  }
+  if (!a.keyframes.empty()) {
+    if (a.prefix) throw UsageError("--keyframe and --prefix cannot be combined yet (give the prefix as a keyframe at 0)");
+    if (!a.segments.empty()) throw UsageError("--keyframe and --segment cannot be combined yet");
+    if (a.features)
+      throw UsageError("--features does not apply with --keyframe: the output is joints placed onto the keyframes "
+                       "(write .npy joints, .bvh or .html)");
+  }
   if (!a.segments.empty()) {
     if (!a.text.empty())
       throw UsageError("--text and --segment exclude each other (--segment TEXT SECONDS gives each part's text)");
@@ -198,6 +257,67 @@ void run_generate(const GenerateArgs& a) {
                      " frames (" + fixed(lo / fcm::motion::kFps, 2) + " to " + fixed(hi / fcm::motion::kFps, 2) +
                      " s at 20 fps" + (a.prefix ? std::string(", new frames after --prefix") : std::string()) + ")");
   }
+  // --edit: the motion, the joints and the frames to regenerate.
+  Matrix<double> edited;
+  fcm::motion::JointMask edit_mask{};
+  Index edit_first = 0, edit_last = 0;
+  if (a.edit) {
+    try {
+      edit_mask = fcm::motion::parse_joint_set(a.edit_joints);
+    } catch (const fcm::ConfigError& e) {
+      throw UsageError(std::string("--edit-joints: ") + e.what());
+    }
+    edited = to_joints(read_motion(*a.edit, a.skeleton, std::nullopt));
+    edit_last = edited.rows() - 1;
+    if (a.edit_range) {
+      const std::string& r = *a.edit_range;
+      const size_t colon = r.find(':');
+      double from = 0, to = 0;
+      const auto number = [](const std::string& v, double& x) {
+        const auto [end, ec] = std::from_chars(v.data(), v.data() + v.size(), x);
+        return !v.empty() && ec == std::errc() && end == v.data() + v.size() && std::isfinite(x);
+      };
+      if (colon == std::string::npos || !number(r.substr(0, colon), from) || !number(r.substr(colon + 1), to) || from < 0 || to <= from)
+        throw UsageError("--edit-range " + r + ": expected START:END in seconds with 0 <= START < END, e.g. --edit-range 1.5:4");
+      edit_first = static_cast<Index>(std::llround(from * fcm::motion::kFps));
+      edit_last = static_cast<Index>(std::llround(to * fcm::motion::kFps)) - 1;
+      if (edit_last >= edited.rows())
+        throw UsageError("--edit-range " + r + ": ends after " + *a.edit + "'s " + fixed(edited.rows() / fcm::motion::kFps, 2) +
+                         " s (" + std::to_string(edited.rows()) + " frames)");
+    }
+    if (edit_last - edit_first + 1 > model.max_frames())
+      throw UsageError("--edit-range: " + std::to_string(edit_last - edit_first + 1) + " frames to edit, more than the model's " +
+                       std::to_string(model.max_frames()) + " (" + fixed(model.max_frames() / fcm::motion::kFps, 2) +
+                       " s); give a shorter --edit-range");
+  }
+  std::vector<fcm::motion::KeySpan> keys;
+  if (!a.keyframes.empty()) {
+    std::vector<std::pair<std::string, fcm::motion::KeySpan>> named;
+    for (const std::string& arg : a.keyframes) {
+      const KeyframeArg k = parse_keyframe(arg);
+      Matrix<double> j = to_joints(read_motion(k.file, a.skeleton, std::nullopt));
+      if (k.frame) {
+        if (*k.frame >= j.rows())
+          throw fcm::FormatError("--keyframe " + arg + ": " + k.file + " has " + std::to_string(j.rows()) +
+                                 " frames, no frame " + std::to_string(*k.frame) + " (frames count from 0)");
+        j = Matrix<double>(j.row(*k.frame));
+      }
+      const Index at = static_cast<Index>(std::llround(k.seconds * fcm::motion::kFps));
+      if (at + j.rows() > frames)
+        throw UsageError("--keyframe " + arg + ": its " + std::to_string(j.rows()) + " frame(s) at frame " + std::to_string(at) +
+                         " end after the motion's " + std::to_string(frames) + " frames (" + fixed(frames / fcm::motion::kFps, 2) +
+                         " s; give --seconds)");
+      named.push_back({arg, {at, std::move(j)}});
+    }
+    std::stable_sort(named.begin(), named.end(), [](const auto& x, const auto& y) { return x.second.frame < y.second.frame; });
+    for (size_t i = 1; i < named.size(); ++i) {
+      const auto& [prev_arg, prev] = named[i - 1];
+      if (named[i].second.frame < prev.frame + prev.joints.rows())
+        throw UsageError("--keyframe " + named[i].first + " overlaps --keyframe " + prev_arg + " (frames [" +
+                         std::to_string(prev.frame) + ", " + std::to_string(prev.frame + prev.joints.rows()) + "))");
+    }
+    for (auto& [arg, k] : named) keys.push_back(std::move(k));
+  }
   Matrix<double> prefix;
   if (a.prefix) {
     prefix = to_joints(read_motion(*a.prefix, a.skeleton, std::nullopt));
@@ -229,6 +349,7 @@ void run_generate(const GenerateArgs& a) {
   fcm::GenerateOptions opt;
   opt.steps = a.steps;
   opt.cfg_scale = a.cfg;
+  opt.feet.enabled = !a.raw_feet;
   ProgressBar bar(!a.quiet && ::isatty(STDERR_FILENO));
   opt.progress = [&bar](int done, int total) { bar(done, total); };
   std::vector<fcm::Generated> out;
@@ -240,6 +361,11 @@ void run_generate(const GenerateArgs& a) {
     for (const fcm::GenerateRequest& r : req) out.push_back(model.generate_sequence(segments, r.seed, opt, a.blend));
   } else if (a.prefix) {
     for (const fcm::GenerateRequest& r : req) out.push_back(model.continue_motion(prefix, r.text, r.frames, r.seed, opt, {a.blend, {}}));
+  } else if (a.edit) {
+    for (const fcm::GenerateRequest& r : req)
+      out.push_back(model.edit(edited, edit_first, edit_last, edit_mask, r.text, r.seed, opt, a.blend));
+  } else if (!keys.empty()) {
+    for (const fcm::GenerateRequest& r : req) out.push_back(model.inbetween(keys, r.text, r.frames, r.seed, opt, {a.blend, true, {}}));
   } else {
     out = model.generate_batch(req, opt);
   }
@@ -269,8 +395,10 @@ void run_generate(const GenerateArgs& a) {
   staged.commit();
   if (!a.quiet) {
     const fcm::GenerationTimes& t = out.front().seconds;
-    const Index made = segments.empty() ? frames : out.front().frames;
+    const Index made = segments.empty() && !a.edit ? frames : out.front().frames;
     const std::string how = a.prefix ? " after the " + std::to_string(prefix.rows()) + " of --prefix"
+                            : !keys.empty() ? " through " + std::to_string(keys.size()) + " keyframe(s)"
+                            : a.edit ? ", frames " + std::to_string(edit_first) + "-" + std::to_string(edit_last) + " of --edit regenerated"
                             : segments.empty() ? std::string()
                                                : " in " + std::to_string(segments.size()) + " segments";
     std::cerr << "flowcomotion: " << a.batch << " x " << made << " frames (" << fixed(made / fcm::motion::kFps, 2)
@@ -304,11 +432,24 @@ void add_generate(CLI::App& app) {
       ->check(CLI::Range(1, 256));
   add_precision_option(*cmd, a->precision);
   cmd->add_flag("--features", a->features, ".npy outputs hold the (T, 263) features instead of (T, 22, 3) joints");
+  cmd->add_flag("--raw-feet", a->raw_feet,
+                "joints as the decoder gives them, without the foot clean-up (planted toes locked, low steps lifted, "
+                "feet on the floor; docs/control.md)");
   cmd->add_flag("--quiet", a->quiet, "no progress bar and no timings on stderr");
   cmd->add_option("--prefix", a->prefix, "continue this motion (.bvh with --skeleton, .npy joints or features); "
                   "--seconds / --frames are then the new part's length (default 3 s)");
+  cmd->add_option("--keyframe", a->keyframes,
+                  "FILE@SECONDS or FILE#FRAME@SECONDS: the motion passes through FILE's motion (or its frame FRAME) at "
+                  "SECONDS, unchanged (repeat; .bvh with --skeleton, .npy joints or features; --seconds is the length)");
+  cmd->add_option("--edit", a->edit,
+                  "regenerate part of this motion (.bvh with --skeleton, .npy joints or features) to follow --text; "
+                  "the rest is kept bit for bit");
+  cmd->add_option("--edit-joints", a->edit_joints,
+                  "with --edit: the joints to regenerate: upper (default), lower, arms, left_arm, right_arm, left_leg, "
+                  "right_leg, head, SMPL-22 joint names or indices 1-21, comma-separated");
+  cmd->add_option("--edit-range", a->edit_range, "with --edit: START:END, the seconds to regenerate (default: all of it)");
   add_skeleton_option(*cmd, a->skeleton);
-  cmd->add_option("--blend", a->blend, "frames over which the new part is blended onto the prefix (default 8)")
+  cmd->add_option("--blend", a->blend, "frames over which the new part is blended onto the prefix or the keyframes (default 8)")
       ->check(CLI::Range(Index(0), Index(200)));
   cmd->add_option("--out", a->out, "output .bvh, .npy or .html (repeat for several)")->required();
   cmd->callback([a] { run_generate(*a); });

@@ -4,7 +4,6 @@
 // perplexity) and kinematic prompt checks of generated motions (turn side, waving hand, walking direction).
 #pragma once
 
-#include "fcm/eval/foot_skating.hpp"
 #include "fcm/eval/metrics.hpp"
 #include "fcm/eval/prompts.hpp"
 #include "fcm/eval/reconstruction.hpp"

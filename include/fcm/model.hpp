@@ -51,7 +51,9 @@
 #include "fcm/flow/solver.hpp"
 #include "fcm/io/checkpoint.hpp"
 #include "fcm/io/safetensors.hpp"
+#include "fcm/motion/edit.hpp"
 #include "fcm/motion/features.hpp"
+#include "fcm/motion/foot_contact.hpp"
 #include "fcm/motion/stitch.hpp"
 #include "fcm/repr/concepts.hpp"
 #include "fcm/repr/representation.hpp"
@@ -87,6 +89,9 @@ struct GenerateOptions {
   int steps = 0;                    // solver (or denoising) steps; 0: the run's flow.sample_steps
   std::optional<double> cfg_scale;  // guidance scale s >= 0 (1 = conditional only); unset: the run's flow.cfg_scale
   std::function<void(int done, int total)> progress;  // after every solver step (e.g. a progress bar)
+  // The foot clean-up of the joints (motion/foot_contact.hpp; on by default, feet.enabled = false for the
+  // decoder's joints as they are). Generated::features stay the decoder's either way.
+  motion::FootCleanupOptions feet;
 };
 
 struct GenerateRequest {
@@ -116,6 +121,13 @@ struct ContinueOptions {
   Index blend_frames = 8;        // frames over which the rest of the difference at the seam fades out
   std::optional<double> ground;  // the height the prefix stands on (m); unset: its lowest joint over all its
                                  // frames, HumanML3D's floor (generate_sequence passes 0, the model's own)
+};
+
+// How Model::inbetween makes its motion pass through the keyframes (motion::reach_keyframes).
+struct InbetweenOptions {
+  Index blend_frames = 8;        // frames on either side of a key over which the pose difference fades out
+  bool hold_latent = true;       // hold the latent rows of keys of >= kMinPrefixFrames frames while sampling (false: the warp alone)
+  std::optional<double> ground;  // the height the keys stand on (m); unset: their lowest joint
 };
 
 // One part of a long motion (Model::generate_sequence): what it shows and for how many frames (20 fps).
@@ -348,6 +360,7 @@ class Model {
                              std::to_string(bad / g.features.cols()) + ", feature " + std::to_string(bad % g.features.cols()) +
                              " (the model's weights or the sampling settings make it overflow)");
       g.joints = motion::recover_from_ric(g.features);
+      if (opt.feet.enabled) g.joints = motion::clean_feet(g.joints, motion::contact_channels(g.features), 0.0, opt.feet);
       if (detail::first_nonfinite(g.joints.data(), g.joints.size()) >= 0)
         throw NumericalError("Model::generate: the joints recovered for \"" + r.text + "\" (seed " + std::to_string(r.seed) +
                              ") have a non-finite value (the model's weights or the sampling settings make it overflow)");
@@ -367,91 +380,157 @@ class Model {
   // are the decoded window's (C + frames rows: the model's version of the prefix tail, then the new frames).
   Generated continue_motion(const Matrix<double>& prefix, const std::string& text, Index frames, std::uint64_t seed,
                             const Options& opt = {}, const ContinueOptions& join = {}) const {
-    using Network = decltype(std::declval<const Head&>().network());
-    if constexpr (!requires(Generator& g, Network net, const Matrix<Scalar>& m, const Padding& p,
-                            const KnownLatent<Scalar>& k) { g.sample_known(net, m, p, p, Matrix<Scalar>(m), k); }) {
-      throw ConfigError("Model::continue_motion: needs a generator that samples with known latent rows "
-                        "(FlowMatching::sample_known); this model samples with " + Traits::name());
-    } else {
-      if (prefix.cols() != motion::kJointsDim)
-        throw ShapeError("Model::continue_motion: prefix must be joints [P, 66], got " + shape_of(prefix));
-      if (detail::first_nonfinite(prefix.data(), prefix.size()) >= 0)
-        throw ConfigError("Model::continue_motion: the prefix has a non-finite joint coordinate");
-      if (frames < 1) throw ConfigError("Model::continue_motion: frames must be >= 1, got " + std::to_string(frames));
-      const Index P = prefix.rows();
-      if (frames > max_frames() - kMinPrefixFrames)
-        throw ConfigError("Model::continue_motion: " + std::to_string(frames) + " new frames leave no room in the "
-                          "model's window of " + std::to_string(max_frames()) + " frames for the " +
-                          std::to_string(kMinPrefixFrames) + " prefix frames it needs to see (at most " +
-                          std::to_string(max_frames() - kMinPrefixFrames) + " new frames per call)");
-      if (P < kMinPrefixFrames)
-        throw ConfigError("Model::continue_motion: the prefix has " + std::to_string(P) + " frames, at least " +
-                          std::to_string(kMinPrefixFrames) + " are needed (" + seconds(kMinPrefixFrames) + " s at 20 fps)");
-      const Index C = std::min(P, max_frames() - frames), W = C + frames;
-      check_request(Request{text, W, seed});
-      check_memory(1, W);
-      Generator gen = make_generator(opt, "Model::continue_motion");
-      std::vector<std::string> unknown = unknown_words(text, "Model::continue_motion");
-
-      GenerationTimes times;
-      auto t0 = std::chrono::steady_clock::now();
-      const text::TextFeatures<Scalar> txt = head_->text_encoder().encode({text});
-      times.text = model_detail::seconds_since(t0);
-
-      // The prefix tail as the model's latent: its features with its own first frame as the skeleton (no
-      // retargeting, as `reconstruct` does), normalised, encoded, on the flow's latent scale.
-      t0 = std::chrono::steady_clock::now();
-      const Matrix<double> context = prefix.bottomRows(C);
-      Matrix<double> pose0(motion::kNumJoints, 3);
-      for (int j = 0; j < motion::kNumJoints; ++j) pose0.row(j) = context.row(0).segment(3 * j, 3);
-      Matrix<double> feats = motion::joints_to_features(context, pose0);  // [C - 1, 263]
-      norm_->normalize(feats);
-      const Padding known_frames(C - 1, {C - 1});
-      const Padding known_lat = vae_latent_padding(known_frames);
-      const Matrix<Scalar> z_known =
-          head_->normalize_latent(ae_->encode(feats.template cast<Scalar>(), known_frames), known_lat);
-
-      const Padding window(W, {W});
-      const Padding lat = vae_latent_padding(window);
-      const Index D = head_->latent_dim();
-      Matrix<Scalar> z = Matrix<Scalar>::Zero(lat.rows(), D);
-      draw_start(z, lat, 0, seed);
-      KnownLatent<Scalar> known{Matrix<Scalar>::Zero(lat.rows(), D), std::vector<std::uint8_t>(static_cast<size_t>(lat.rows()), 0)};
-      const Index held = std::min(known_lat.length(0), lat.length(0)) - 1;
+    const char* who = "Model::continue_motion";
+    if (prefix.cols() != motion::kJointsDim)
+      throw ShapeError(std::string(who) + ": prefix must be joints [P, 66], got " + shape_of(prefix));
+    if (detail::first_nonfinite(prefix.data(), prefix.size()) >= 0)
+      throw ConfigError(std::string(who) + ": the prefix has a non-finite joint coordinate");
+    if (frames < 1) throw ConfigError(std::string(who) + ": frames must be >= 1, got " + std::to_string(frames));
+    const Index P = prefix.rows();
+    if (frames > max_frames() - kMinPrefixFrames)
+      throw ConfigError(std::string(who) + ": " + std::to_string(frames) + " new frames leave no room in the "
+                        "model's window of " + std::to_string(max_frames()) + " frames for the " +
+                        std::to_string(kMinPrefixFrames) + " prefix frames it needs to see (at most " +
+                        std::to_string(max_frames() - kMinPrefixFrames) + " new frames per call)");
+    if (P < kMinPrefixFrames)
+      throw ConfigError(std::string(who) + ": the prefix has " + std::to_string(P) + " frames, at least " +
+                        std::to_string(kMinPrefixFrames) + " are needed (" + seconds(kMinPrefixFrames) + " s at 20 fps)");
+    const Index C = std::min(P, max_frames() - frames), W = C + frames;
+    // The prefix tail as the model's latent, all its rows but the one at the seam (the encoder saw the clip's
+    // end there).
+    const Matrix<double> context = prefix.bottomRows(C);
+    Generated g = sample_window(who, text, W, seed, opt, [&](KnownLatent<Scalar>& known, const Padding& lat) {
+      const Matrix<Scalar> z_known = encode_clip(context);
+      const Index held = std::min(static_cast<Index>(z_known.rows()), lat.length(0)) - 1;
       for (Index r = 0; r < held; ++r) {
         known.value.row(r) = z_known.row(r);
         known.rows[static_cast<size_t>(r)] = 1;
       }
-      const auto on_step = [&](const SampleStep<Scalar>& st) {
-        if (opt.progress) opt.progress(st.step, st.steps);
-      };
-      z = gen.sample_known(head_->network(), txt.features, txt.pad, lat, std::move(z), known, on_step);
-      times.sampling = model_detail::seconds_since(t0);
+    });
+    const auto t0 = std::chrono::steady_clock::now();
+    g.frames = P + frames;
+    const double ground = join.ground ? *join.ground : motion::floor_height(prefix);
+    Matrix<double> decoded = motion::recover_from_ric(g.features);
+    const Matrix<double> contacts = motion::contact_channels(g.features);
+    // The floor shift before the join (which stands the window on the prefix's ground), the locks after it,
+    // on the new frames only (a planting that runs across the seam stays where the prefix has the toe).
+    if (opt.feet.enabled) motion::align_floor(decoded, contacts, 0.0, opt.feet);
+    Matrix<double> stitched = motion::continue_after(context, decoded, join.blend_frames, ground);
+    if (opt.feet.enabled) stitched = motion::lock_feet(stitched, contacts, ground, opt.feet, C);
+    g.joints.resize(P + frames, motion::kJointsDim);
+    g.joints.topRows(P) = prefix;
+    g.joints.bottomRows(frames) = stitched.bottomRows(frames);
+    check_joints_finite(g, who);
+    g.seconds.decoding += model_detail::seconds_since(t0);
+    return g;
+  }
 
-      t0 = std::chrono::steady_clock::now();
-      Generated g;
-      g.caption = text;
-      g.frames = P + frames;
-      g.seed = seed;
-      g.unknown_words = std::move(unknown);
-      g.features = ae_->decode(head_->denormalize_latent(z, lat), window).template cast<double>();
-      norm_->denormalize(g.features);
-      if (detail::first_nonfinite(g.features.data(), g.features.size()) >= 0)
-        throw NumericalError("Model::continue_motion: the motion for \"" + text + "\" (seed " + std::to_string(seed) +
-                             ") has a non-finite value (the model's weights or the sampling settings make it overflow)");
-      const double ground = join.ground ? *join.ground : motion::floor_height(prefix);
-      const Matrix<double> stitched =
-          motion::continue_after(context, motion::recover_from_ric(g.features), join.blend_frames, ground);
-      g.joints.resize(P + frames, motion::kJointsDim);
-      g.joints.topRows(P) = prefix;
-      g.joints.bottomRows(frames) = stitched.bottomRows(frames);
-      if (detail::first_nonfinite(g.joints.data(), g.joints.size()) >= 0)
-        throw NumericalError("Model::continue_motion: the joints for \"" + text + "\" (seed " + std::to_string(seed) +
-                             ") have a non-finite value");
-      times.decoding = model_detail::seconds_since(t0);
-      g.seconds = times;
-      return g;
+  // A motion of `frames` frames (at most one window) that follows `text` and passes through the keyframes:
+  // poses or stretches of joints at given frames, in the user's world; the result's rows of each key are the
+  // key's joints bit for bit (docs/control.md). The latent rows of a stretch of at least kMinPrefixFrames frames
+  // are held while sampling (its own encoding, but the rows where it meets generated frames); poses are not
+  // held. Then the decoded motion is turned, moved and blended onto the keys (motion::reach_keyframes), and the
+  // feet cleaned (the keys kept).
+  Generated inbetween(const std::vector<motion::KeySpan>& keys, const std::string& text, Index frames, std::uint64_t seed,
+                      const Options& opt = {}, const InbetweenOptions& ib = {}) const {
+    const char* who = "Model::inbetween";
+    check_request(Request{text, frames, seed});
+    motion::check_keyframes(keys, frames, who);
+    if (ib.blend_frames < 0) throw ConfigError(std::string(who) + ": blend_frames must be >= 0, got " + std::to_string(ib.blend_frames));
+    Generated g = sample_window(who, text, frames, seed, opt, [&](KnownLatent<Scalar>& known, const Padding& lat) {
+      if (!ib.hold_latent) return;
+      for (const motion::KeySpan& key : keys) {
+        // A pose (or a stretch too short to encode) is not held: the encoding of the pose held still made the
+        // model stop there (at a pose at frame 0, 1.5-3x the largest velocity change of a walk; docs/control.md).
+        const Index n = key.joints.rows();
+        if (n < kMinPrefixFrames) continue;
+        const Matrix<Scalar> zk = encode_clip(key.joints);
+        const Index L = zk.rows();
+        // Latent row i covers the key's frames [4i, 4i + 4); not the rows at a seam with generated frames.
+        const Index first = key.frame > 0 ? 1 : 0, last = key.frame + n < frames ? L - 2 : L - 1;
+        for (Index i = first; i <= last; ++i) {
+          const Index row = (key.frame + kVaeDownsample * i + kVaeDownsample / 2) / kVaeDownsample;
+          if (row < 0 || row >= lat.length(0)) continue;
+          known.value.row(row) = zk.row(i);
+          known.rows[static_cast<size_t>(row)] = 1;
+        }
+      }
+    });
+    const auto t0 = std::chrono::steady_clock::now();
+    g.frames = frames;
+    double ground = std::numeric_limits<double>::infinity();
+    if (ib.ground)
+      ground = *ib.ground;
+    else
+      for (const motion::KeySpan& key : keys) ground = std::min(ground, motion::floor_height(key.joints));
+    Matrix<double> decoded = motion::recover_from_ric(g.features);
+    const Matrix<double> contacts = motion::contact_channels(g.features);
+    if (opt.feet.enabled) motion::align_floor(decoded, contacts, 0.0, opt.feet);
+    g.joints = motion::reach_keyframes(decoded, keys, ib.blend_frames, ground);
+    if (opt.feet.enabled) {
+      std::vector<bool> keep(static_cast<size_t>(frames), false);
+      for (const motion::KeySpan& key : keys) std::fill_n(keep.begin() + static_cast<std::ptrdiff_t>(key.frame), key.joints.rows(), true);
+      g.joints = motion::lock_feet(g.joints, contacts, ground, opt.feet, keep);
     }
+    check_joints_finite(g, who);
+    g.seconds.decoding += model_detail::seconds_since(t0);
+    return g;
+  }
+
+  // `motion` joints [T, 66] (the user's, SMPL-22, metres, Y up, 20 fps) with the joints in `joints` over frames
+  // [first, last] regenerated to follow `text` (docs/control.md "Editing part of a motion"); every other frame,
+  // and every joint that is not edited (nor hangs from an edited one), is `motion`'s bit for bit. The model sees
+  // a window of the clip around the edit (at most max_frames()); the latent rows of the window outside the edit
+  // (less one row of margin each side) are held, the rest generated; the regenerated joints are put onto the
+  // clip by motion::transfer_joints (the clip's bone lengths, the generated bone directions in the clip's
+  // facing), and a leg edited whole gets the foot clean-up. Features: the decoded window's.
+  Generated edit(const Matrix<double>& motion, Index first, Index last, const motion::JointMask& joints, const std::string& text,
+                 std::uint64_t seed, const Options& opt = {}, Index blend_frames = 8) const {
+    const char* who = "Model::edit";
+    if (motion.cols() != motion::kJointsDim) throw ShapeError(std::string(who) + ": motion must be joints [T, 66], got " + shape_of(motion));
+    if (!motion.allFinite()) throw ConfigError(std::string(who) + ": the motion has a non-finite joint coordinate");
+    const Index T = motion.rows();
+    if (T < kMinPrefixFrames)
+      throw ConfigError(std::string(who) + ": the motion has " + std::to_string(T) + " frames, at least " +
+                        std::to_string(kMinPrefixFrames) + " are needed");
+    if (first < 0 || last < first || last >= T)
+      throw ConfigError(std::string(who) + ": the edit [" + std::to_string(first) + ", " + std::to_string(last) +
+                        "] is not inside the motion's frames [0, " + std::to_string(T - 1) + "]");
+    if (std::none_of(joints.begin(), joints.end(), [](bool b) { return b; })) throw ConfigError(std::string(who) + ": no joint to edit");
+    if (joints[0]) throw ConfigError(std::string(who) + ": the pelvis (joint 0) cannot be edited");
+    const Index n = last - first + 1, W = std::min(T, max_frames());
+    if (n > W)
+      throw ConfigError(std::string(who) + ": the edit has " + std::to_string(n) + " frames, more than the model's window of " +
+                        std::to_string(max_frames()) + " (" + seconds(max_frames()) + " s)");
+    const Index w0 = std::clamp<Index>(first - (W - n) / 2, 0, T - W);
+    const Matrix<double> clip = motion.middleRows(w0, W);
+    // The clip's latent rows outside the edit, less one row of margin each side, are held.
+    Generated g = sample_window(who, text, W, seed, opt, [&](KnownLatent<Scalar>& known, const Padding& lat) {
+      const Matrix<Scalar> zk = encode_clip(clip);
+      for (Index i = 0; i < std::min<Index>(zk.rows(), lat.length(0)); ++i) {
+        const Index from = w0 + kVaeDownsample * i, to = from + kVaeDownsample - 1;  // the row's frames
+        if (to < first - kVaeDownsample || from > last + kVaeDownsample) {
+          known.value.row(i) = zk.row(i);
+          known.rows[static_cast<size_t>(i)] = 1;
+        }
+      }
+    });
+    const auto t0 = std::chrono::steady_clock::now();
+    g.frames = T;
+    Matrix<double> part = motion::transfer_joints(clip, motion::recover_from_ric(g.features), first - w0, last - w0, joints, blend_frames);
+    // A leg edited whole (hip, knee, ankle and toe) gets its feet locked; the kept frames stay.
+    motion::FootCleanupOptions feet = opt.feet;
+    feet.legs = {joints[1] && joints[4] && joints[7] && joints[10], joints[2] && joints[5] && joints[8] && joints[11]};
+    if (feet.enabled && (feet.legs[0] || feet.legs[1])) {
+      std::vector<bool> keep(static_cast<size_t>(W), true);
+      std::fill_n(keep.begin() + static_cast<std::ptrdiff_t>(first - w0), n, false);
+      part = motion::lock_feet(part, motion::contact_channels(g.features), motion::floor_height(motion), feet, keep);
+    }
+    g.joints = motion;
+    g.joints.middleRows(first, n) = part.middleRows(first - w0, n);
+    check_joints_finite(g, who);
+    g.seconds.decoding += model_detail::seconds_since(t0);
+    return g;
   }
 
   // One motion of several prompts, as long as wanted (docs/control.md): segment 0 is generated, every later
@@ -614,6 +693,69 @@ class Model {
   // Sample b's starting noise z0 on its valid latent rows, from Rng(seed) row by row: what FlowMatching::sample
   // draws for a batch of one, so a request gives the same motion alone or in a batch (rows stay as they were
   // elsewhere).
+  // joints [n >= 2, 66] -> the clip on the flow head's latent scale [floor(floor((n - 1) / 2) / 2), D]: its
+  // features with its own first frame as the skeleton (no retargeting, as `reconstruct` does), normalised,
+  // encoded.
+  Matrix<Scalar> encode_clip(const Matrix<double>& joints) const {
+    Matrix<double> pose0(motion::kNumJoints, 3);
+    for (int j = 0; j < motion::kNumJoints; ++j) pose0.row(j) = joints.row(0).segment(3 * j, 3);
+    Matrix<double> feats = motion::joints_to_features(joints, pose0);  // [n - 1, 263]
+    norm_->normalize(feats);
+    const Padding frames(feats.rows(), {feats.rows()});
+    return head_->normalize_latent(ae_->encode(feats.template cast<Scalar>(), frames), vae_latent_padding(frames));
+  }
+  // The sampling that continue_motion, inbetween and edit share: one window of W frames for `text` from
+  // `seed`, the latent rows that hold(known, lat) sets held on the path (FlowMatching::sample_known), decoded
+  // and denormalised into g.features; caption, seed, unknown words and the phases' times are filled in.
+  template <class Hold>
+  Generated sample_window(const char* who, const std::string& text, Index W, std::uint64_t seed, const Options& opt,
+                          const Hold& hold) const {
+    using Network = decltype(std::declval<const Head&>().network());
+    if constexpr (!requires(Generator& g, Network net, const Matrix<Scalar>& m, const Padding& p,
+                            const KnownLatent<Scalar>& k) { g.sample_known(net, m, p, p, Matrix<Scalar>(m), k); }) {
+      throw ConfigError(std::string(who) + ": needs a generator that samples with known latent rows "
+                        "(FlowMatching::sample_known); this model samples with " + Traits::name());
+    } else {
+      check_request(Request{text, W, seed});
+      check_memory(1, W);
+      Generator gen = make_generator(opt, who);
+      Generated g;
+      g.caption = text;
+      g.seed = seed;
+      g.unknown_words = unknown_words(text, who);
+      auto t0 = std::chrono::steady_clock::now();
+      const text::TextFeatures<Scalar> txt = head_->text_encoder().encode({text});
+      g.seconds.text = model_detail::seconds_since(t0);
+
+      t0 = std::chrono::steady_clock::now();
+      const Padding window(W, {W});
+      const Padding lat = vae_latent_padding(window);
+      const Index D = head_->latent_dim();
+      Matrix<Scalar> z = Matrix<Scalar>::Zero(lat.rows(), D);
+      draw_start(z, lat, 0, seed);
+      KnownLatent<Scalar> known{Matrix<Scalar>::Zero(lat.rows(), D), std::vector<std::uint8_t>(static_cast<size_t>(lat.rows()), 0)};
+      hold(known, lat);
+      const auto on_step = [&](const SampleStep<Scalar>& st) {
+        if (opt.progress) opt.progress(st.step, st.steps);
+      };
+      z = gen.sample_known(head_->network(), txt.features, txt.pad, lat, std::move(z), known, on_step);
+      g.seconds.sampling = model_detail::seconds_since(t0);
+
+      t0 = std::chrono::steady_clock::now();
+      g.features = ae_->decode(head_->denormalize_latent(z, lat), window).template cast<double>();
+      norm_->denormalize(g.features);
+      if (detail::first_nonfinite(g.features.data(), g.features.size()) >= 0)
+        throw NumericalError(std::string(who) + ": the motion for \"" + text + "\" (seed " + std::to_string(seed) +
+                             ") has a non-finite value (the model's weights or the sampling settings make it overflow)");
+      g.seconds.decoding = model_detail::seconds_since(t0);
+      return g;
+    }
+  }
+  static void check_joints_finite(const Generated& g, const char* who) {
+    if (detail::first_nonfinite(g.joints.data(), g.joints.size()) >= 0)
+      throw NumericalError(std::string(who) + ": the joints for \"" + g.caption + "\" (seed " + std::to_string(g.seed) +
+                           ") have a non-finite value");
+  }
   static void draw_start(Matrix<Scalar>& z, const Padding& lat, Index b, std::uint64_t seed) {
     Rng rng(seed);
     for (Index r = b * lat.time; r < b * lat.time + lat.length(b); ++r)
@@ -700,6 +842,16 @@ class AnyModel {
                               Index blend_frames = 8) const {
     return impl_->generate_sequence(segments, seed, opt, blend_frames);
   }
+  // Model::edit of the loaded model.
+  Generated edit(const Matrix<double>& motion, Index first, Index last, const motion::JointMask& joints, const std::string& text,
+                 std::uint64_t seed, const Options& opt = {}, Index blend_frames = 8) const {
+    return impl_->edit(motion, first, last, joints, text, seed, opt, blend_frames);
+  }
+  // Model::inbetween of the loaded model.
+  Generated inbetween(const std::vector<motion::KeySpan>& keys, const std::string& text, Index frames, std::uint64_t seed,
+                      const Options& opt = {}, const InbetweenOptions& ib = {}) const {
+    return impl_->inbetween(keys, text, frames, seed, opt, ib);
+  }
   // Model::continue_motion of the loaded model.
   Generated continue_motion(const Matrix<double>& prefix, const std::string& text, Index frames, std::uint64_t seed,
                             const Options& opt = {}, const ContinueOptions& join = {}) const {
@@ -727,6 +879,10 @@ class AnyModel {
     virtual Generated continue_motion(const Matrix<double>&, const std::string&, Index, std::uint64_t, const Options&,
                                       const ContinueOptions&) const = 0;
     virtual Generated generate_sequence(const std::vector<MotionSegment>&, std::uint64_t, const Options&, Index) const = 0;
+    virtual Generated inbetween(const std::vector<motion::KeySpan>&, const std::string&, Index, std::uint64_t, const Options&,
+                                const InbetweenOptions&) const = 0;
+    virtual Generated edit(const Matrix<double>&, Index, Index, const motion::JointMask&, const std::string&, std::uint64_t,
+                           const Options&, Index) const = 0;
     virtual Index min_frames() const = 0;
     virtual Index max_frames() const = 0;
     virtual std::uint64_t generation_bytes(Index batch, Index frames) const = 0;
@@ -752,6 +908,14 @@ class AnyModel {
     Generated generate_sequence(const std::vector<MotionSegment>& segments, std::uint64_t seed, const Options& o,
                                 Index blend) const override {
       return model.generate_sequence(segments, seed, o, blend);
+    }
+    Generated inbetween(const std::vector<motion::KeySpan>& keys, const std::string& text, Index frames, std::uint64_t seed,
+                        const Options& o, const InbetweenOptions& ib) const override {
+      return model.inbetween(keys, text, frames, seed, o, ib);
+    }
+    Generated edit(const Matrix<double>& motion, Index first, Index last, const motion::JointMask& joints, const std::string& text,
+                   std::uint64_t seed, const Options& o, Index blend) const override {
+      return model.edit(motion, first, last, joints, text, seed, o, blend);
     }
     Index min_frames() const override { return model.min_frames(); }
     Index max_frames() const override { return model.max_frames(); }
