@@ -511,7 +511,23 @@ TEST_CASE("swing clearance lifts a shuffling step to the clearance and leaves hi
   CHECK(steps >= 2);
 }
 
-TEST_CASE("clean_feet stands planted toes on the floor; the options and shapes are checked", "[motion][control][feet]") {
+TEST_CASE("optional smoothing lowers the jerk of the cleaned motion and leaves kept frames alone", "[motion][control][feet]") {
+  const RealWalk w = real_walk();
+  Matrix<double> sway = w.joints;
+  for (Index t = 0; t < sway.rows(); ++t)
+    for (int k = 0; k < fm::kNumJoints; ++k) sway(t, 3 * k) += 0.04 * std::sin(static_cast<double>(t));
+  fm::FootCleanupOptions opt;
+  const Matrix<double> locked = fm::lock_feet(sway, w.contacts, 0.0, opt, 20);
+  opt.smooth_sigma = 1.5;
+  const Matrix<double> smoothed = fm::lock_feet(sway, w.contacts, 0.0, opt, 20);
+  CHECK(smoothed.topRows(20) == sway.topRows(20));  // kept, bit for bit
+  INFO("jerk: locked " << fcm::eval::mean_jerk(locked) << ", smoothed " << fcm::eval::mean_jerk(smoothed));
+  CHECK(fcm::eval::mean_jerk(smoothed.bottomRows(47)) < 0.7 * fcm::eval::mean_jerk(locked.bottomRows(47)));
+  opt.smooth_sigma = -1;
+  CHECK_THROWS_WITH(fm::lock_feet(sway, w.contacts, 0.0, opt), Catch::Contains("smooth_sigma >= 0"));
+}
+
+TEST_CASE("clean_feet stands planted toes on the floor, and the options and shapes are checked", "[motion][control][feet]") {
   const RealWalk w = real_walk();
   fm::FootCleanupOptions all_planted;
   all_planted.contact_height = 1.0;

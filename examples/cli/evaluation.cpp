@@ -165,6 +165,7 @@ struct EvaluateGenerationArgs {
   Index mm_captions = 100, mm_repeats = 30, batch = 32, max_entries = 0;
   bool quiet = false;
   bool raw_feet = false;             // the decoder's joints, without the foot clean-up
+  double smooth = 0;                 // the clean-up's optional smoothing (frames)
   bool features_from_joints = false;  // learned metrics on features made from the (cleaned) joints
 };
 
@@ -288,6 +289,7 @@ void run_evaluate_generation(const EvaluateGenerationArgs& a) {
   gen_opt.steps = a.steps;
   gen_opt.cfg_scale = a.cfg_scale;
   gen_opt.feet.enabled = !a.raw_feet;
+  gen_opt.feet.smooth_sigma = a.smooth;
   RowAccumulator real_row, gen_row;
   double generation_seconds = 0;
   Index generated = 0;
@@ -432,6 +434,7 @@ void run_evaluate_generation(const EvaluateGenerationArgs& a) {
                       {"solver", a.solver},
                       {"cfg_scale", a.cfg_scale ? nlohmann::json(*a.cfg_scale) : nlohmann::json(nullptr)},
                       {"foot_cleanup", !a.raw_feet},
+                      {"smooth_sigma", a.smooth},
                       {"features_from_joints", a.features_from_joints}};
   if (!a.json.empty()) write_text(a.json, j.dump(1) + "\n");
   auto line = [&](const char* name, const nlohmann::json& row) {
@@ -489,6 +492,8 @@ void add_evaluate_generation(CLI::App& app) {
   cmd->add_option("--max-entries", a->max_entries, "at most N entries per draw of the split (smoke runs)")
       ->check(CLI::NonNegativeNumber);
   cmd->add_flag("--raw-feet", a->raw_feet, "generated joints without the foot clean-up (docs/control.md)");
+  cmd->add_option("--smooth", a->smooth, "the clean-up's optional smoothing: a Gaussian of SIGMA frames (default 0, off)")
+      ->check(CLI::Range(0.0, 20.0));
   cmd->add_flag("--features-from-joints", a->features_from_joints,
                 "FID, R-precision, ... on features made from the generated joints (after the clean-up unless "
                 "--raw-feet) instead of the decoder's features");

@@ -127,6 +127,7 @@ struct GenerateArgs {
   bool features = false;
   bool quiet = false;
   bool raw_feet = false;
+  double smooth = 0;  // --smooth SIGMA: the clean-up's optional smoothing (frames)
   std::vector<std::string> out;
   // --segment TEXT SECONDS ...: one long motion. The seconds are read here, not by CLI11 (its pair-of-number
   // conversion trips GCC 12's -Wmaybe-uninitialized), so that a bad number names its segment.
@@ -199,6 +200,7 @@ void run_generate(const GenerateArgs& a) {
   if (a.prefix && a.features)
     throw UsageError("--features does not apply with --prefix: the output is joints joined onto the prefix's "
                      "(write .npy joints, .bvh or .html)");
+  if (a.raw_feet && a.smooth > 0) throw UsageError("--smooth is part of the foot clean-up, which --raw-feet turns off");
   if (a.skeleton && !a.prefix && a.keyframes.empty() && !a.edit)
     throw UsageError("--skeleton applies to a .bvh --prefix, --keyframe or --edit only");
   if (!a.edit && (a.edit_range || a.edit_joints != "upper"))
@@ -350,6 +352,7 @@ void run_generate(const GenerateArgs& a) {
   opt.steps = a.steps;
   opt.cfg_scale = a.cfg;
   opt.feet.enabled = !a.raw_feet;
+  opt.feet.smooth_sigma = a.smooth;
   ProgressBar bar(!a.quiet && ::isatty(STDERR_FILENO));
   opt.progress = [&bar](int done, int total) { bar(done, total); };
   std::vector<fcm::Generated> out;
@@ -435,6 +438,9 @@ void add_generate(CLI::App& app) {
   cmd->add_flag("--raw-feet", a->raw_feet,
                 "joints as the decoder gives them, without the foot clean-up (planted toes locked, low steps lifted, "
                 "feet on the floor; docs/control.md)");
+  cmd->add_option("--smooth", a->smooth,
+                  "with the foot clean-up: also smooth every joint over time by a Gaussian of SIGMA frames (default 0, off)")
+      ->check(CLI::Range(0.0, 20.0));
   cmd->add_flag("--quiet", a->quiet, "no progress bar and no timings on stderr");
   cmd->add_option("--prefix", a->prefix, "continue this motion (.bvh with --skeleton, .npy joints or features); "
                   "--seconds / --frames are then the new part's length (default 3 s)");

@@ -123,8 +123,9 @@ with tempfile.TemporaryDirectory() as tmp:
         diag[f"generated walk seed {seed}, as decoded"] = diagnosis(np.load(out).astype(np.float64), np.load(feats), 0.0)
     result["diagnosis"] = diag
 
-    def both(label, args, part=slice(None), per=None):
-        for feet, flag in (("as decoded", ["--raw-feet"]), ("cleaned", [])):
+    def both(label, args, part=slice(None), per=None, smooth=False):
+        ways = [("as decoded", ["--raw-feet"]), ("cleaned", [])] + ([("cleaned and smoothed (--smooth 1.5)", ["--smooth", "1.5"])] if smooth else [])
+        for feet, flag in ways:
             vals = []
             for seed in range(a.seeds):
                 tool("generate", *MODEL, "--quiet", "--seed", str(seed), "--out", out, *args, *flag)
@@ -136,7 +137,7 @@ with tempfile.TemporaryDirectory() as tmp:
                     vals.append(measures(j, 0.0))
             rows[f"{label}, {feet}"] = vals
 
-    both("generated \"a person walks forward\" 6 s", ["--text", "a person walks forward", "--seconds", "6"])
+    both("generated \"a person walks forward\" 6 s", ["--text", "a person walks forward", "--seconds", "6"], smooth=True)
     both("generated \"a person bows\" 6 s", ["--text", "a person bows", "--seconds", "6"])
     walk = os.path.join(CLIPS, "dataset-1_walk_normal_001.bvh")
     # the continuation stands on the clip's floor: measured above the clip's lowest joint like the real rows

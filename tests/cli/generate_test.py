@@ -108,14 +108,18 @@ with tempfile.TemporaryDirectory() as tmp:
     if os.path.exists(o("c.npy")) and np.array_equal(np.load(o("a.npy")), np.load(o("c.npy"))):
         failures.append("seed 4 gave the same motion as seed 3")
 
-    # --features: the (T, 263) features; their recovery is the joints of the same run.
+    # --features: the (T, 263) features; their recovery is the joints of the same run (without the foot
+    # clean-up, which moves the joints: --raw-feet).
+    gen("--frames", "40", "--seed", "3", "--quiet", "--raw-feet", "--out", o("raw.npy"))
     gen("--frames", "40", "--seed", "3", "--quiet", "--features", "--out", o("f.npy"))
     if os.path.exists(o("f.npy")):
         f = np.load(o("f.npy"))
         if f.shape != (40, 263) or not np.isfinite(f).all():
             failures.append(f"--features: shape {f.shape}")
-        elif abs(float(f[0, 3]) - float(np.load(o("a.npy"))[0, 0, 1])) > 1e-5:
-            failures.append("--features: the root height differs from the joints' pelvis height")
+        elif abs(float(f[0, 3]) - float(np.load(o("raw.npy"))[0, 0, 1])) > 1e-5:
+            failures.append("--features: the root height differs from the --raw-feet joints' pelvis height")
+        elif np.array_equal(np.load(o("raw.npy")), np.load(o("a.npy"))):
+            failures.append("--raw-feet gave the same joints as the default (the foot clean-up did nothing)")
 
     # Timings on stderr without --quiet (and no progress bar: stderr is not a terminal here).
     p = gen("--seconds", "2.5", "--out", o("s.npy"))

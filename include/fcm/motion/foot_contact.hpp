@@ -14,8 +14,10 @@
 //      never rises `swing_clearance` above the floor is lifted by the least half-sine that makes it reach it;
 //   4. legs: the ankle and the toe move together by the correction (the foot keeps its shape) and the knee is
 //      solved by two-bone IK from the hip, bone lengths and bending plane of the frame kept; a target beyond
-//      the leg's reach is taken as near as the straight leg allows.
-// Joints other than the legs' knee, ankle and toe are never moved (but by the floor shift); a frame with no
+//      the leg's reach is taken as near as the straight leg allows;
+//   5. optional (smooth_sigma > 0, off by default): every joint smoothed over time by a Gaussian of that many
+//      frames (bone lengths then change slightly), grown in from kept frames like the corrections.
+// Joints other than the legs' knee, ankle and toe are never moved (but by the floor shift and step 5); a frame with no
 // correction is left bit for bit. Kept rows (a continuation's prefix, an in-between's keyframes: the user's
 // frames) are returned as given, a planting that runs across them is held where they have the toe, and the
 // corrections grow in from them over blend_frames.
@@ -24,6 +26,7 @@
 #include "fcm/core/abi.hpp"
 #include "fcm/core/error.hpp"
 #include "fcm/core/tensor.hpp"
+#include "fcm/motion/features.hpp"
 #include "fcm/motion/skeleton.hpp"
 
 #include <Eigen/Core>
@@ -48,6 +51,7 @@ struct FootCleanupOptions {
   double max_correction = 0.5;     // m: the most a lock moves a toe in the ground plane (a safety limit)
   bool align_floor = true;         // step 1
   std::array<bool, 2> legs = {true, true};  // lock the left, the right leg (a part edit of one leg: only it)
+  double smooth_sigma = 0;         // step 5, optional: a Gaussian over time of this many frames on every joint; 0 = off
 };
 
 // The contact channels of HumanML3D features [T, 263] (or [T, 4] already): columns 259-262, left ankle, left
@@ -98,11 +102,12 @@ inline void check(const char* who, const Matrix<double>& joints, const Matrix<do
     throw ShapeError(std::string(who) + ": contacts must be [T, 4] for joints of " + std::to_string(joints.rows()) +
                      " frames, got " + shape_of(contacts));
   if (!std::isfinite(opt.contact_threshold) || !(opt.contact_height > 0) || opt.blend_frames < 0 ||
-      !(opt.swing_clearance >= 0) || !(opt.min_step >= 0) || !(opt.max_correction >= 0) ||
+      !(opt.swing_clearance >= 0) || !(opt.min_step >= 0) || !(opt.max_correction >= 0) || !(opt.smooth_sigma >= 0) ||
+      !std::isfinite(opt.smooth_sigma) ||
       !std::isfinite(opt.max_correction) || !std::isfinite(opt.contact_height) ||
       !std::isfinite(opt.swing_clearance) || !std::isfinite(opt.min_step))
     throw ConfigError(std::string(who) + ": options must be finite, contact_height > 0, blend_frames, swing_clearance, "
-                                         "min_step and max_correction >= 0");
+                                         "min_step, max_correction and smooth_sigma >= 0");
   if (first_free < 0 || first_free > joints.rows())
     throw ConfigError(std::string(who) + ": first_free " + std::to_string(first_free) + " outside [0, " +
                       std::to_string(joints.rows()) + "]");
@@ -175,6 +180,21 @@ inline Matrix<double> lock_feet(const Matrix<double>& joints, const Matrix<doubl
   if (static_cast<Index>(keep.size()) != T)
     throw ShapeError("lock_feet: keep has " + std::to_string(keep.size()) + " rows for joints of " + std::to_string(T) + " frames");
   const auto kept = [&](Index t) { return static_cast<bool>(keep[static_cast<size_t>(t)]); };
+  // Frames to the nearest kept frame (0 on one): corrections grow in from kept frames over blend_frames.
+  std::vector<Index> dist(static_cast<size_t>(T));
+  {
+    Index since = std::numeric_limits<Index>::max() / 2;
+    for (Index t = 0; t < T; ++t) dist[static_cast<size_t>(t)] = since = kept(t) ? 0 : since + 1;
+    since = std::numeric_limits<Index>::max() / 2;
+    for (Index t = T - 1; t >= 0; --t) {
+      since = kept(t) ? 0 : since + 1;
+      dist[static_cast<size_t>(t)] = std::min(dist[static_cast<size_t>(t)], since);
+    }
+  }
+  const double B = static_cast<double>(opt.blend_frames);
+  const auto grow_in = [&](Index t) {
+    return dist[static_cast<size_t>(t)] >= opt.blend_frames ? 1.0 : raised_cosine(static_cast<double>(dist[static_cast<size_t>(t)]) / B);
+  };
   Matrix<double> out = joints;
   for (size_t side = 0; side < kLegs.size(); ++side) {
     if (!opt.legs[side]) continue;
@@ -221,7 +241,6 @@ inline Matrix<double> lock_feet(const Matrix<double>& joints, const Matrix<doubl
         if (on[static_cast<size_t>(t)]) return true;
       return false;
     };
-    const double B = static_cast<double>(opt.blend_frames);
     for (size_t k = 0; k < locks.size(); ++k) {
       const Interval& cur = locks[k];
       const bool has_next = k + 1 < locks.size();
@@ -264,19 +283,9 @@ inline Matrix<double> lock_feet(const Matrix<double>& joints, const Matrix<doubl
       }
     // Away from kept frames the corrections grow in over blend_frames: the motion leaves the user's frames
     // smoothly even where a planting starts right after them.
-    if (opt.blend_frames > 0) {
-      Index since = std::numeric_limits<Index>::max() / 2;
-      std::vector<Index> dist(static_cast<size_t>(T));
-      for (Index t = 0; t < T; ++t) dist[static_cast<size_t>(t)] = since = kept(t) ? 0 : since + 1;
-      since = std::numeric_limits<Index>::max() / 2;
-      for (Index t = T - 1; t >= 0; --t) {
-        since = kept(t) ? 0 : since + 1;
-        dist[static_cast<size_t>(t)] = std::min(dist[static_cast<size_t>(t)], since);
-      }
+    if (opt.blend_frames > 0)
       for (Index t = 0; t < T; ++t)
-        if (dist[static_cast<size_t>(t)] < opt.blend_frames)
-          shift.row(t) *= raised_cosine(static_cast<double>(dist[static_cast<size_t>(t)]) / B);
-    }
+        if (dist[static_cast<size_t>(t)] < opt.blend_frames) shift.row(t) *= grow_in(t);
     for (Index t = 0; t < T; ++t) {
       if (kept(t) || shift.row(t).isZero(0.0)) continue;
       const Point3 H = joint(joints, t, leg.hip), K = joint(joints, t, leg.knee), A = joint(joints, t, leg.ankle);
@@ -286,6 +295,15 @@ inline Matrix<double> lock_feet(const Matrix<double>& joints, const Matrix<doubl
       set_joint(out, t, leg.knee, knee);
       set_joint(out, t, leg.ankle, ankle);
       set_joint(out, t, leg.toe, ankle + (joint(joints, t, leg.toe) - A));
+    }
+  }
+  // Step 5: smoothing, grown in from kept frames like the corrections; kept frames stay as given.
+  if (opt.smooth_sigma > 0) {
+    const Matrix<double> smooth = gaussian_filter_nearest(out, opt.smooth_sigma);
+    for (Index t = 0; t < T; ++t) {
+      if (kept(t)) continue;
+      const double w = opt.blend_frames > 0 ? grow_in(t) : 1.0;
+      out.row(t) = (1 - w) * out.row(t) + w * smooth.row(t);
     }
   }
   return out;
