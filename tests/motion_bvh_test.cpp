@@ -6,6 +6,9 @@
 #include <fcm/motion/bvh.hpp>
 #include <fcm/motion/bvh_export.hpp>
 #include <fcm/motion/bvh_map.hpp>
+#include <fcm/motion/facing.hpp>
+#include <fcm/motion/retarget.hpp>
+#include <fcm/motion/rig_map_json.hpp>
 
 #include "support/paths.hpp"
 
@@ -635,7 +638,59 @@ Matrix<double> circle_walk(Index frames) {
   return j;
 }
 
+// Imports each BVH with Blender (tests/blender/import_bvh.py, one Blender start for all) and returns, per file,
+// the largest |Blender's joint position - our FK| and the largest coordinate (BVH units). Every bone Blender
+// made must be a joint of the file and every joint a bone.
+struct BlenderGap {
+  double worst = 0, extent = 0;
+};
+std::vector<BlenderGap> blender_vs_our_fk(const fs::path& dir, const std::vector<std::pair<std::string, fs::path>>& inputs) {
+  const fs::path script = fs::path(FCM_TEST_FIXTURES_DIR).parent_path().parent_path() / "blender" / "import_bvh.py";
+  REQUIRE(fs::exists(script));
+  std::string cmd = "blender -b --factory-startup --python-exit-code 1 --python '" + script.string() + "' --";
+  for (size_t k = 0; k < inputs.size(); ++k)
+    cmd += " '" + inputs[k].second.string() + "' '" + (dir / ("blender" + std::to_string(k) + ".npy")).string() + "'";
+  cmd += " > '" + (dir / "blender.log").string() + "' 2>&1";
+  const int rc = std::system(cmd.c_str());
+  std::ifstream logf(dir / "blender.log");
+  const std::string log((std::istreambuf_iterator<char>(logf)), std::istreambuf_iterator<char>());
+  INFO("blender output:\n" << log);
+  REQUIRE(rc == 0);
+  std::vector<BlenderGap> gaps;
+  for (size_t k = 0; k < inputs.size(); ++k) {
+    INFO(inputs[k].first);
+    const fs::path out = dir / ("blender" + std::to_string(k) + ".npy");
+    const auto a = fcm::load_npy<double>(out);
+    std::ifstream names_file(out.string() + ".names.txt");
+    std::vector<std::string> names;
+    for (std::string n; std::getline(names_file, n);)
+      if (!n.empty()) names.push_back(n);
+    const Bvh b = read_bvh(inputs[k].second);
+    const Matrix<double> ours = forward_kinematics(b);
+    const Index nb = static_cast<Index>(names.size());
+    REQUIRE(a.shape == std::vector<Index>{b.frames(), nb, 3});
+    REQUIRE(names.size() == b.joints.size());
+    BlenderGap g;
+    for (Index n = 0; n < nb; ++n) {
+      const int idx = b.find(names[static_cast<size_t>(n)]);
+      REQUIRE(idx >= 0);
+      for (Index f = 0; f < b.frames(); ++f)
+        for (int x = 0; x < 3; ++x) {
+          g.worst = std::max(g.worst, std::abs(a.data[static_cast<size_t>((f * nb + n) * 3 + x)] - ours(f, 3 * idx + x)));
+          g.extent = std::max(g.extent, std::abs(ours(f, 3 * idx + x)));
+        }
+    }
+    report("blender import of " + inputs[k].first + ": max |blender - ours| = " + fmt(g.worst) + " (BVH units; coordinates up to " +
+           fmt(g.extent) + ")");
+    gaps.push_back(g);
+  }
+  return gaps;
+}
+
+bool blender_missing() { return std::system("command -v blender > /dev/null 2>&1") != 0; }
+
 }  // namespace
+
 
 TEST_CASE("Export: a synthetic walk in a circle turning 450 degrees round-trips and keeps a continuous yaw", "[bvh][export]") {
   const Matrix<double> j = circle_walk(100);
@@ -699,13 +754,11 @@ TEST_CASE("Export rejects bad input and writes nothing", "[bvh][export]") {
 //   * a Bandai BVH as shipped (6 channels on every joint, Hips' OFFSET overridden by its channels),
 // so it checks both the exporter and our FK's reading of position channels against an independent reader.
 TEST_CASE("Blender's BVH importer places every joint where our FK does (SKIPPED when blender is not installed)", "[bvh][blender]") {
-  if (std::system("command -v blender > /dev/null 2>&1") != 0) {
+  if (blender_missing()) {
     WARN("SKIPPED: blender is not installed (Debian package 'blender'); tests/blender/import_bvh.py was not run");
     return;
   }
   TempDir dir;
-  const fs::path script = fs::path(FCM_TEST_FIXTURES_DIR).parent_path().parent_path() / "blender" / "import_bvh.py";
-  REQUIRE(fs::exists(script));
   ExportOptions exact;
   exact.bone_translations = true;
   write_smpl22_bvh(dir / "circle.bvh", circle_walk(40));
@@ -714,40 +767,365 @@ TEST_CASE("Blender's BVH importer places every joint where our FK does (SKIPPED 
       {"our export of a synthetic circle walk", dir / "circle.bvh"},
       {"our exact-mode export of golden joints", dir / "golden_exact.bvh"},
       {"a Bandai BVH as shipped", bandai_bvh("dataset-1_run_normal_001")}};
-  std::string cmd = "blender -b --factory-startup --python-exit-code 1 --python '" + script.string() + "' --";
-  for (size_t k = 0; k < inputs.size(); ++k)
-    cmd += " '" + inputs[k].second.string() + "' '" + (dir / ("blender" + std::to_string(k) + ".npy")).string() + "'";
-  cmd += " > '" + (dir / "blender.log").string() + "' 2>&1";
-  const int rc = std::system(cmd.c_str());
-  std::ifstream logf(dir / "blender.log");
-  const std::string log((std::istreambuf_iterator<char>(logf)), std::istreambuf_iterator<char>());
-  INFO("blender output:\n" << log);
-  REQUIRE(rc == 0);
+  const std::vector<BlenderGap> gaps = blender_vs_our_fk(dir.path, inputs);
   for (size_t k = 0; k < inputs.size(); ++k) {
     INFO(inputs[k].first);
-    const fs::path out = dir / ("blender" + std::to_string(k) + ".npy");
-    const auto a = fcm::load_npy<double>(out);
-    std::ifstream names_file(out.string() + ".names.txt");
-    std::vector<std::string> names;
-    for (std::string n; std::getline(names_file, n);)
-      if (!n.empty()) names.push_back(n);
-    const Bvh b = read_bvh(inputs[k].second);
-    const Matrix<double> ours = forward_kinematics(b);
-    const Index nb = static_cast<Index>(names.size());
-    REQUIRE(a.shape == std::vector<Index>{b.frames(), nb, 3});
-    REQUIRE(names.size() == b.joints.size());
-    double worst = 0, extent = 0;
-    for (Index n = 0; n < nb; ++n) {
-      const int idx = b.find(names[static_cast<size_t>(n)]);
-      REQUIRE(idx >= 0);
-      for (Index f = 0; f < b.frames(); ++f)
-        for (int x = 0; x < 3; ++x) {
-          worst = std::max(worst, std::abs(a.data[static_cast<size_t>((f * nb + n) * 3 + x)] - ours(f, 3 * idx + x)));
-          extent = std::max(extent, std::abs(ours(f, 3 * idx + x)));
-        }
+    CHECK(gaps[k].worst < 1e-6 * std::max(1.0, gaps[k].extent) * 10);  // Blender works in float32
+  }
+}
+
+// ---- retargeting (fcm/motion/retarget.hpp) ----------------------------------------------------------------
+
+namespace {
+
+// The largest distance between the same joints of two animated copies of one rig ([F, 3J] FK each, first
+// `frames` frames), over the joints listed.
+double max_joint_gap(const Matrix<double>& a, const Matrix<double>& b, const std::vector<int>& joints, Index frames) {
+  double worst = 0;
+  for (int j : joints)
+    for (Index f = 0; f < frames; ++f) worst = std::max(worst, (at(a, f, j) - at(b, f, j)).norm());
+  return worst;
+}
+
+std::vector<int> mapped_joints(const RigMap& m) {
+  std::vector<int> out;
+  for (int t : m.joint)
+    if (t >= 0) out.push_back(t);
+  return out;
+}
+
+// The Bandai rig with its joints renamed (a name missing from `names` is kept).
+Bvh renamed(Bvh b, const std::vector<std::pair<std::string, std::string>>& names) {
+  for (auto& j : b.joints)
+    for (const auto& [from, to] : names)
+      if (j.name == from) j.name = to;
+  return b;
+}
+
+const std::vector<std::pair<std::string, std::string>> kBandaiToMixamo = {
+    {"Hips", "mixamorig:Hips"},           {"Spine", "mixamorig:Spine"},           {"Chest", "mixamorig:Spine1"},
+    {"Neck", "mixamorig:Neck"},           {"Head", "mixamorig:Head"},             {"Shoulder_L", "mixamorig:LeftShoulder"},
+    {"UpperArm_L", "mixamorig:LeftArm"},  {"LowerArm_L", "mixamorig:LeftForeArm"}, {"Hand_L", "mixamorig:LeftHand"},
+    {"Shoulder_R", "mixamorig:RightShoulder"}, {"UpperArm_R", "mixamorig:RightArm"}, {"LowerArm_R", "mixamorig:RightForeArm"},
+    {"Hand_R", "mixamorig:RightHand"},    {"UpperLeg_L", "mixamorig:LeftUpLeg"},  {"LowerLeg_L", "mixamorig:LeftLeg"},
+    {"Foot_L", "mixamorig:LeftFoot"},     {"Toes_L", "mixamorig:LeftToeBase"},    {"UpperLeg_R", "mixamorig:RightUpLeg"},
+    {"LowerLeg_R", "mixamorig:RightLeg"}, {"Foot_R", "mixamorig:RightFoot"},      {"Toes_R", "mixamorig:RightToeBase"},
+    {"joint_Root", "mixamorig:Root"}};
+const std::vector<std::pair<std::string, std::string>> kBandaiToUnreal = {
+    {"Hips", "pelvis"},        {"Spine", "spine_01"},     {"Chest", "spine_03"},    {"Neck", "neck_01"},
+    {"Head", "head"},          {"Shoulder_L", "clavicle_l"}, {"UpperArm_L", "upperarm_l"}, {"LowerArm_L", "lowerarm_l"},
+    {"Hand_L", "hand_l"},      {"Shoulder_R", "clavicle_r"}, {"UpperArm_R", "upperarm_r"}, {"LowerArm_R", "lowerarm_r"},
+    {"Hand_R", "hand_r"},      {"UpperLeg_L", "thigh_l"}, {"LowerLeg_L", "calf_l"},   {"Foot_L", "foot_l"},
+    {"Toes_L", "ball_l"},      {"UpperLeg_R", "thigh_r"}, {"LowerLeg_R", "calf_r"},   {"Foot_R", "foot_r"},
+    {"Toes_R", "ball_r"},      {"joint_Root", "root"}};
+
+// The Bandai clip as SMPL-22 joints at its own rate (exact positions of its joints) and at 20 fps.
+ImportedMotion bandai_smpl22(const std::string& clip, double fps) {
+  ImportOptions io;
+  io.target_fps = fps;
+  return read_bvh_smpl22(bandai_bvh(clip), bandai_joint_map(), io);
+}
+
+}  // namespace
+
+TEST_CASE("auto_rig_map finds the presets' joints on the Bandai rig, both CMU namings and our SMPL-22 export", "[bvh][retarget]") {
+  const fs::path cmu = fcm::test::data_dir() / "cmu" / "bvh";
+  const std::vector<std::pair<fs::path, std::string>> rigs = {{bandai_bvh("dataset-1_walk_normal_001"), "bandai"},
+                                                              {bandai_bvh("dataset-2_walk_active_024"), "bandai"},
+                                                              {cmu / "01_01.bvh", "cmu"},
+                                                              {cmu / "131_02.bvh", "cmu"}};
+  for (const auto& [file, preset] : rigs) {
+    INFO(file.string());
+    const Bvh rig = read_bvh(file);
+    const RigMap a = auto_rig_map(rig), p = rig_map_preset(rig, preset, file.string());
+    INFO("auto: " << describe_rig_map(rig, a) << "\npreset: " << describe_rig_map(rig, p));
+    CHECK(a.joint == p.joint);
+    CHECK_NOTHROW(check_rig_map(rig, a, file.string()));
+  }
+  const Bvh ours = smpl22_to_bvh(golden_joints("dataset-1_walk-back_normal_001"));
+  const RigMap a = auto_rig_map(ours);
+  for (int j = 0; j < kNumJoints; ++j) CHECK(a.joint[static_cast<size_t>(j)] == ours.find(kJointNames[static_cast<size_t>(j)]));
+  CHECK(a.joint == rig_map_preset(ours, "smpl22").joint);
+}
+
+TEST_CASE("Rigs with Mixamo-style and Unreal-style names (the Bandai rig renamed) are recognised without a map", "[bvh][retarget]") {
+  const Bvh bandai = read_bvh(bandai_bvh("dataset-2_walk-turn-right_masculine_007"));
+  const RigMap reference = rig_map_preset(bandai, "bandai");
+  const ImportedMotion m = bandai_smpl22("dataset-2_walk-turn-right_masculine_007", kFps);
+  const Bvh expected = retarget(m.joints, bandai, reference).bvh;
+  for (const auto& names : {kBandaiToMixamo, kBandaiToUnreal}) {
+    const Bvh rig = renamed(bandai, names);
+    INFO(rig.joints[1].name);
+    const RigMap a = auto_rig_map(rig);
+    INFO(describe_rig_map(rig, a));
+    CHECK(a.joint == reference.joint);
+    const RetargetResult r = retarget(m.joints, rig, a);
+    CHECK(r.bvh.motion == expected.motion);
+  }
+}
+
+TEST_CASE("Round trip Bandai BVH -> SMPL-22 -> the Bandai rig puts every joint where the clip has it", "[bvh][retarget]") {
+  for (const std::string clip : {"dataset-2_walk-turn-right_masculine_007", "dataset-1_run_normal_001", "dataset-2_raise-up-both-hands_elderly_006"}) {
+    INFO(clip);
+    const Bvh rig = read_bvh(bandai_bvh(clip));
+    const RigMap map = rig_map_preset(rig, "bandai");
+    // At the clip's own 30 fps the SMPL joints are the rig's joints: exact.
+    const ImportedMotion own = bandai_smpl22(clip, 0);
+    RetargetOptions opt;
+    opt.source_fps = own.fps;
+    const RetargetResult r = retarget(own.joints, rig, map, opt);
+    REQUIRE(r.fps == Approx(30.0));
+    REQUIRE(r.bvh.frames() == rig.frames());
+    CHECK(r.scale == Approx(100.0).epsilon(1e-9));  // centimetres per metre, from the leg lengths alone
+    const Matrix<double> original = forward_kinematics(rig), ours = forward_kinematics(r.bvh);
+    const double exact = max_joint_gap(original, ours, mapped_joints(map), rig.frames());
+    report("retarget round trip " + clip + " at 30 fps: max joint gap " + fmt(exact) + " cm");
+    CHECK(exact < 1e-6);
+    // Through the model's 20 fps: the interpolated frames' bones are shorter than the rig's (chords of the
+    // bones' arcs), so a joint lands off by the shortening of the bones above it; the bound is measured.
+    const ImportedMotion at20 = bandai_smpl22(clip, kFps);
+    RetargetOptions o20;
+    o20.fps = kFps;
+    const RetargetResult r20 = retarget(at20.joints, rig, map, o20);
+    REQUIRE(r20.bvh.frames() == at20.joints.rows());
+    ImportOptions keep;
+    keep.target_fps = 0;
+    const ImportedMotion back = import_smpl22(r20.bvh, bandai_joint_map(), keep);
+    const double gap20 = (back.joints - at20.joints).rowwise().lpNorm<Eigen::Infinity>().maxCoeff();
+    report("retarget round trip " + clip + " through 20 fps: max joint coordinate gap " + fmt(gap20) + " m");
+    CHECK(gap20 < 0.01);
+  }
+}
+
+TEST_CASE("Onto the CMU rig: every limb bone points as the source's, the root path scales by the legs, the feet stand on the floor", "[bvh][retarget][cmu]") {
+  const std::string clip = "dataset-2_walk-turn-right_masculine_007";
+  const ImportedMotion m = bandai_smpl22(clip, kFps);
+  for (const char* cmu_file : {"01_01.bvh", "131_02.bvh"}) {
+    INFO(cmu_file);
+    const fs::path file = fcm::test::data_dir() / "cmu" / "bvh" / cmu_file;
+    const Bvh cmu = read_bvh(file);
+    RetargetOptions opt;
+    opt.fps = kFps;  // compare frame by frame (the template's own rate, 120 fps, is checked below)
+    const RetargetResult r = retarget(m.joints, cmu, auto_rig_map(cmu), opt, file.string());
+    const ImportedMotion back = import_smpl22(r.bvh, cmu_joint_map(), ImportOptions{0, {}}, file.string());
+    REQUIRE(back.joints.rows() == m.joints.rows());
+    // Bones of a chain (one mapped child) are copied direction by direction; the bones out of the pelvis and
+    // the chest are fitted jointly to the rig's own pelvis and rib cage, which differ between the two rigs.
+    double worst_deg = 0;
+    for (int j : {4, 5, 7, 8, 10, 11, 15, 18, 19, 20, 21})
+      for (Index f = 0; f < m.joints.rows(); ++f) {
+        const int p = kParents[static_cast<size_t>(j)];
+        const Eigen::Vector3d u = at(back.joints, f, j) - at(back.joints, f, p), v = at(m.joints, f, j) - at(m.joints, f, p);
+        worst_deg = std::max(worst_deg, std::acos(std::clamp(u.normalized().dot(v.normalized()), -1.0, 1.0)) * 180 / 3.14159265358979);
+      }
+    report(std::string("retarget Bandai walk onto CMU ") + cmu_file + ": limb bones within " + fmt(worst_deg) + " degrees, scale " +
+           fmt(r.scale) + " units/m");
+    CHECK(worst_deg < 1e-3);
+    // The pelvis path is the source's times the leg ratio (in metres: ratio of the two rigs' legs).
+    const double ratio = r.scale * cmu_joint_map().unit_scale;
+    double path_gap = 0;
+    for (Index f = 0; f < m.joints.rows(); ++f) {
+      const Eigen::Vector3d a = at(back.joints, f, 0), b = ratio * at(m.joints, f, 0);
+      path_gap = std::max(path_gap, std::hypot(a.x() - b.x(), a.z() - b.z()));
     }
-    report("blender import of " + inputs[k].first + ": max |blender - ours| = " + fmt(worst) + " (BVH units; coordinates up to " +
-           fmt(extent) + ")");
-    CHECK(worst < 1e-6 * std::max(1.0, extent) * 10);  // Blender works in float32
+    CHECK(path_gap < 1e-6);
+    CHECK(ratio > 0.8);
+    CHECK(ratio < 1.1);
+    // Feet on the floor: the lowest toe or ankle over the clip is the source's lowest times the ratio.
+    double low_src = 1e9, low_tgt = 1e9;
+    for (Index f = 0; f < m.joints.rows(); ++f)
+      for (int j : {7, 8, 10, 11}) {
+        low_src = std::min(low_src, m.joints(f, 3 * j + 1));
+        low_tgt = std::min(low_tgt, back.joints(f, 3 * j + 1));
+      }
+    CHECK(low_tgt == Approx(ratio * low_src).margin(1e-9));
+    // Facing: the body turns as the source's (the facing yaw within a few degrees over the whole turn).
+    double worst_yaw = 0;
+    for (Index f = 0; f < m.joints.rows(); ++f) {
+      const double d = std::remainder(facing_yaw(back.joints, f) - facing_yaw(m.joints, f), 2 * 3.14159265358979);
+      worst_yaw = std::max(worst_yaw, std::abs(d) * 180 / 3.14159265358979);
+    }
+    report(std::string("retarget onto CMU ") + cmu_file + ": facing within " + fmt(worst_yaw) + " degrees of the source's");
+    CHECK(worst_yaw < 10.0);
+    // At the template's own rate.
+    const RetargetResult own = retarget(m.joints, cmu, auto_rig_map(cmu), RetargetOptions{}, file.string());
+    CHECK(own.fps == Approx(120.0));
+    CHECK(own.bvh.frames() == resampled_frames(m.joints.rows(), kFps, 120.0));
+  }
+}
+
+TEST_CASE("Retargeted Bandai -> CMU -> Bandai keeps the limbs' directions and the path", "[bvh][retarget][cmu]") {
+  const std::string clip = "dataset-1_walk_normal_001";
+  const Bvh bandai = read_bvh(bandai_bvh(clip));
+  const Bvh cmu = read_bvh(fcm::test::data_dir() / "cmu" / "bvh" / "01_01.bvh");
+  const ImportedMotion m = bandai_smpl22(clip, kFps);
+  RetargetOptions opt;
+  opt.fps = kFps;
+  const RetargetResult on_cmu = retarget(m.joints, cmu, auto_rig_map(cmu), opt);
+  const ImportedMotion cmu_joints = import_smpl22(on_cmu.bvh, cmu_joint_map(), ImportOptions{0, {}});
+  const RetargetResult home = retarget(cmu_joints.joints, bandai, auto_rig_map(bandai), opt);
+  const ImportedMotion again = import_smpl22(home.bvh, bandai_joint_map(), ImportOptions{0, {}});
+  // The chains' directions are copied twice, so the limb bones point as the clip's; the pelvis returns to
+  // within the two rigs' different pelvis-to-ankle geometry (measured).
+  double limbs = 0, path = 0;
+  for (Index f = 0; f < m.joints.rows(); ++f) {
+    for (int j : {4, 5, 7, 8, 10, 11, 18, 19, 20, 21}) {
+      const int p = kParents[static_cast<size_t>(j)];
+      const Eigen::Vector3d u = at(again.joints, f, j) - at(again.joints, f, p), v = at(m.joints, f, j) - at(m.joints, f, p);
+      limbs = std::max(limbs, std::acos(std::clamp(u.normalized().dot(v.normalized()), -1.0, 1.0)) * 180 / 3.14159265358979);
+    }
+    path = std::max(path, (at(again.joints, f, 0) - at(m.joints, f, 0)).norm());
+  }
+  report("retarget Bandai -> CMU -> Bandai: limb bones within " + fmt(limbs) + " degrees, pelvis within " + fmt(path) + " m");
+  CHECK(limbs < 1e-3);
+  CHECK(path < 0.02);
+}
+
+TEST_CASE("The target's rest pose does not matter: a T-pose and an A-pose rig give the same joint positions", "[bvh][retarget]") {
+  const Matrix<double> j = golden_joints("dataset-1_walk-back_normal_001");
+  const Bvh tpose = smpl22_to_bvh(j);
+  Bvh apose = tpose;
+  // Lower both arms by 45 degrees in the rest pose: the elbows' and wrists' offsets turned about the forward axis.
+  for (const auto& [name, angle] : {std::pair<std::string, double>{"left_elbow", -0.785398}, {"left_wrist", -0.785398},
+                                    {"right_elbow", 0.785398}, {"right_wrist", 0.785398}}) {
+    BvhJoint& b = apose.joints[static_cast<size_t>(apose.find(name))];
+    const Eigen::Matrix3d r = Eigen::AngleAxisd(angle, Eigen::Vector3d::UnitZ()).toRotationMatrix();
+    b.offset = r * b.offset;
+    if (b.end_site) b.end_site = r * *b.end_site;
+  }
+  const RigMap map = auto_rig_map(tpose);
+  CHECK(auto_rig_map(apose).joint == map.joint);
+  for (int reference : {0, -1}) {  // from the template's first frame, and from its zero rotations (T vs A)
+    INFO("reference frame " << reference);
+    RetargetOptions opt;
+    opt.reference_frame = reference;
+    const RetargetResult a = retarget(j, tpose, map, opt), b = retarget(j, apose, map, opt);
+    const double gap = max_joint_gap(forward_kinematics(a.bvh), forward_kinematics(b.bvh), mapped_joints(map), a.bvh.frames());
+    CHECK(gap < 1e-9);
+  }
+  const RetargetResult a = retarget(j, tpose, map), b = retarget(j, apose, map);
+  // ... while their elbow channels differ (the A-pose rig's arm turns 45 degrees less).
+  const Index col = tpose.joints[static_cast<size_t>(tpose.find("left_shoulder"))].first_channel;
+  CHECK((a.bvh.motion.col(col) - b.bvh.motion.col(col)).cwiseAbs().maxCoeff() > 1.0);
+}
+
+TEST_CASE("A turn past 180 degrees retargets onto the Bandai and CMU rigs with continuous rotations and channels", "[bvh][retarget]") {
+  const Matrix<double> j = circle_walk(120);
+  const std::vector<std::pair<std::string, Bvh>> rigs = {{"bandai", read_bvh(bandai_bvh("dataset-1_walk_normal_001"))},
+                                                         {"cmu", read_bvh(fcm::test::data_dir() / "cmu" / "bvh" / "01_01.bvh")}};
+  for (const auto& [what, rig] : rigs) {
+    for (bool keep : {false, true}) {
+      INFO(what << (keep ? ", the template's channel orders kept" : ""));
+      RetargetOptions opt;
+      opt.fps = kFps;
+      opt.keep_channel_orders = keep;
+      const RetargetResult r = retarget(j, rig, auto_rig_map(rig), opt);
+      // No flips: every joint's local rotation changes by little from frame to frame (geodesic angle).
+      double worst_turn = 0, worst_step = 0;
+      std::string where;
+      for (Index t = 1; t < r.bvh.frames(); ++t)
+        for (size_t k = 0; k < r.bvh.joints.size(); ++k) {
+          const Eigen::Matrix3d a = local_transform(r.bvh, static_cast<int>(k), t - 1).first;
+          const Eigen::Matrix3d b = local_transform(r.bvh, static_cast<int>(k), t).first;
+          worst_turn = std::max(worst_turn, Eigen::AngleAxisd(a.transpose() * b).angle() * 180 / 3.14159265358979);
+          const BvhJoint& bj = r.bvh.joints[k];
+          for (size_t c = 0; c < bj.channels.size(); ++c)
+            if (is_rotation(bj.channels[c])) {
+              const Index col = bj.first_channel + static_cast<Index>(c);
+              const double step = std::abs(r.bvh.motion(t, col) - r.bvh.motion(t - 1, col));
+              if (step > worst_step) {
+                worst_step = step;
+                where = bj.name + " " + channel_name(bj.channels[c]) + " frame " + std::to_string(t);
+              }
+            }
+        }
+      INFO("largest channel step at " << where);
+      report("retarget of the 450-degree circle walk onto " + what + (keep ? " (orders kept)" : " (" + r.reordered + ")") +
+             ": largest rotation step " + fmt(worst_turn) + " degrees, largest channel step " + fmt(worst_step) + " degrees");
+      CHECK(worst_turn < 20.0);
+      if (!keep) {
+        CHECK_FALSE(r.reordered.empty());  // both rigs turn the pelvis about the middle axis of their order
+        CHECK(worst_step < 30.0);
+      }
+      // The facing turns through the whole 450 degrees, as the source's.
+      const ImportedMotion back = import_smpl22(r.bvh, joint_map_preset(what), ImportOptions{0, {}});
+      double turned = 0;
+      for (Index t = 1; t < back.joints.rows(); ++t)
+        turned += std::remainder(facing_yaw(back.joints, t) - facing_yaw(back.joints, t - 1), 2 * 3.14159265358979);
+      CHECK(std::abs(turned) * 180 / 3.14159265358979 == Approx(450.0).margin(5.0));
+    }
+  }
+}
+
+TEST_CASE("Rig maps that cannot carry a body are refused with the joint named, JSON maps with the file and field", "[bvh][retarget]") {
+  TempDir dir;
+  const Bvh rig = read_bvh(bandai_bvh("dataset-1_walk_normal_001"));
+  // A rig whose feet have names nothing recognises: the ankle is named as missing.
+  const Bvh odd = renamed(rig, {{"Foot_L", "Pied_G"}, {"Foot_R", "Pied_D"}});
+  const RigMap a = auto_rig_map(odd);
+  CHECK_THROWS_WITH(check_rig_map(odd, a, "odd.bvh"), Contains("rig 'odd.bvh'") && Contains("no joint for the required left_hip"));
+  // A JSON map names them; it may start from the automatic map.
+  write_text(dir / "map.json", R"({"base": "auto", "joints": {"Pied_G": "left_ankle", "Pied_D": "right_ankle"}})");
+  const RigMap fixed = read_rig_map(dir / "map.json", odd, "odd.bvh");
+  CHECK(fixed.joint[7] == odd.find("Pied_G"));
+  CHECK_NOTHROW(check_rig_map(odd, fixed));
+  CHECK(fixed.joint == rig_map_preset(rig, "bandai").joint);  // the knees and hips found from the named ankles
+  write_text(dir / "map2.json", R"({"base": "bandai", "joints": {"Hips": "pelvis"}})");
+  CHECK(read_rig_map(dir / "map2.json", rig).joint == rig_map_preset(rig, "bandai").joint);
+  const auto json_error = [&](const std::string& text, const std::string& message) {
+    INFO(text);
+    write_text(dir / "bad.json", text);
+    CHECK_THROWS_WITH(read_rig_map(dir / "bad.json", rig, "rig.bvh"), Contains(message) && Contains("bad.json"));
+  };
+  json_error("{", "not valid JSON");
+  json_error(R"({"joints": {"Hips": "pelvis"}, "scale": 2})", "unknown field \"scale\"");
+  json_error(R"({"joints": {"Hipz": "pelvis"}})", "joints.\"Hipz\": the rig 'rig.bvh' has no joint of that name");
+  json_error(R"({"joints": {"Hips": "hips"}})", "joints.\"Hips\": expected an SMPL joint name (pelvis, left_hip");
+  json_error(R"({"base": "mixamo", "joints": {}})", "\"base\": expected auto, bandai, cmu, smpl22 or none, got \"mixamo\"");
+  json_error(R"({"joints": ["Hips"]})", "\"joints\" must be an object");
+  json_error(R"({"joints": {"Hips": "pelvis", "Spine": "pelvis"}})", "joints.\"Spine\": pelvis is already given to 'Hips'");
+  // null unmaps a joint the base mapped.
+  write_text(dir / "map3.json", R"({"base": "bandai", "joints": {"Toes_L": null}})");
+  CHECK(read_rig_map(dir / "map3.json", rig).joint[10] == -1);
+  // Nesting: the left knee under the right hip is refused.
+  RigMap swapped = rig_map_preset(rig, "bandai");
+  std::swap(swapped.joint[4], swapped.joint[5]);
+  CHECK_THROWS_WITH(check_rig_map(rig, swapped), Contains("'LowerLeg_L' (right_knee) hangs below 'UpperLeg_L' (left_hip)"));
+  RigMap twice = rig_map_preset(rig, "bandai");
+  twice.joint[6] = twice.joint[3];
+  CHECK_THROWS_WITH(check_rig_map(rig, twice), Contains("'Spine' stands for both spine1 and spine2"));
+  // Bad motion and options.
+  const RigMap map = rig_map_preset(rig, "bandai");
+  CHECK_THROWS_AS(retarget(Matrix<double>(4, 65), rig, map), fcm::ShapeError);
+  Matrix<double> nan = golden_joints("dataset-1_walk-back_normal_001");
+  nan(2, 5) = std::nan("");
+  CHECK_THROWS_WITH(retarget(nan, rig, map), Contains("non-finite joint coordinate at frame 2, joint 1"));
+  RetargetOptions bad;
+  bad.axes(0, 0) = 2;
+  CHECK_THROWS_WITH(retarget(golden_joints("dataset-1_walk-back_normal_001"), rig, map, bad), Contains("axes must be a rotation"));
+}
+
+TEST_CASE("Blender imports every retargeted BVH with its joints where our FK has them (SKIPPED when blender is not installed)", "[bvh][retarget][blender]") {
+  if (blender_missing()) {
+    WARN("SKIPPED: blender is not installed (Debian package 'blender'); tests/blender/import_bvh.py was not run");
+    return;
+  }
+  TempDir dir;
+  const ImportedMotion m = bandai_smpl22("dataset-2_walk-turn-right_masculine_007", kFps);
+  std::vector<std::pair<std::string, fs::path>> inputs;
+  const fs::path cmu = fcm::test::data_dir() / "cmu" / "bvh";
+  const Bvh bandai = read_bvh(bandai_bvh("dataset-1_walk_normal_001"));
+  for (const auto& [what, rig] : {std::pair<std::string, Bvh>{"bandai", bandai}, {"cmu_01_01", read_bvh(cmu / "01_01.bvh")},
+                                  {"cmu_131_02", read_bvh(cmu / "131_02.bvh")}, {"mixamo_named", renamed(bandai, kBandaiToMixamo)},
+                                  {"smpl22", smpl22_to_bvh(m.joints)}}) {
+    const fs::path out = dir / (what + ".bvh");
+    write_bvh(out, retarget(m.joints, rig, auto_rig_map(rig)).bvh, BvhWriteOptions{6});
+    inputs.emplace_back("the walk retargeted onto " + what, out);
+  }
+  const std::vector<BlenderGap> gaps = blender_vs_our_fk(dir.path, inputs);
+  for (size_t k = 0; k < inputs.size(); ++k) {
+    INFO(inputs[k].first);
+    // Six written decimals and Blender's float32: a few millionths of the coordinates' size.
+    CHECK(gaps[k].worst < 1e-5 * std::max(1.0, gaps[k].extent));
   }
 }

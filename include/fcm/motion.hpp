@@ -11,5 +11,7 @@
 #include "fcm/motion/features.hpp"
 #include "fcm/motion/quaternion.hpp"
 #include "fcm/motion/recover.hpp"
+#include "fcm/motion/retarget.hpp"
+#include "fcm/motion/rig_map_json.hpp"
 #include "fcm/motion/skeleton.hpp"
 #include "fcm/motion/stitch.hpp"
