@@ -26,15 +26,34 @@ test_packages=(
   # third-party checks of our outputs: Blender imports exported BVH; headless Chromium renders the viewer
   blender chromium fonts-dejavu-core
 )
+# The Khronos glTF validator runs on Node.js (install_gltf_validator below); Debian's nodejs and npm unless
+# the machine has a node and npm already (this kind of machine comes with NodeSource's, which conflict).
+if ! command -v node >/dev/null || ! command -v npm >/dev/null; then
+  test_packages+=(nodejs npm)
+fi
 [ "$build_only" -eq 1 ] || packages+=("${test_packages[@]}")
 # Extra packages a script needs beyond these (scripts/fuzz.sh: clang), as arguments.
 packages+=("$@")
+
+# The Khronos glTF validator (npm registry), which the tests run on our glTF files: pinned in
+# tests/gltf/package-lock.json, installed into tests/gltf/node_modules with Debian's Node.js and npm.
+install_gltf_validator() {
+  [ "$build_only" -eq 0 ] || return 0
+  local dir
+  dir="$(cd "$(dirname "$0")/.." && pwd)/tests/gltf"
+  [ -f "$dir/node_modules/gltf-validator/package.json" ] && return 0
+  echo "setup: installing the glTF validator (npm ci in tests/gltf)"
+  npm ci --prefix "$dir" --no-audit --no-fund --loglevel=error >/dev/null
+}
 
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
-[ ${#missing[@]} -eq 0 ] && exit 0
+if [ ${#missing[@]} -eq 0 ]; then
+  install_gltf_validator
+  exit 0
+fi
 
 echo "setup: installing ${missing[*]}"
 sudo=""
@@ -45,4 +64,5 @@ fi
 export DEBIAN_FRONTEND=noninteractive
 $sudo apt-get update -qq
 $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+install_gltf_validator
 echo "setup: done"

@@ -7,6 +7,7 @@
 #include <fcm/motion/bvh_export.hpp>
 #include <fcm/motion/bvh_map.hpp>
 #include <fcm/motion/facing.hpp>
+#include <fcm/motion/gltf_export.hpp>
 #include <fcm/motion/retarget.hpp>
 #include <fcm/motion/rig_map_json.hpp>
 
@@ -25,6 +26,8 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
+#include <tuple>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
@@ -1127,5 +1130,219 @@ TEST_CASE("Blender imports every retargeted BVH with its joints where our FK has
     INFO(inputs[k].first);
     // Six written decimals and Blender's float32: a few millionths of the coordinates' size.
     CHECK(gaps[k].worst < 1e-5 * std::max(1.0, gaps[k].extent));
+  }
+}
+
+// ---- glTF 2.0 (fcm/motion/gltf_export.hpp) ------------------------------------------------------------------
+
+namespace {
+
+struct GlbFile {
+  nlohmann::json json;
+  std::string bin;
+};
+
+GlbFile read_glb(const std::string& bytes) {
+  auto u32 = [&](size_t at) {
+    std::uint32_t v = 0;
+    for (int k = 0; k < 4; ++k) v |= static_cast<std::uint32_t>(static_cast<unsigned char>(bytes[at + static_cast<size_t>(k)])) << (8 * k);
+    return v;
+  };
+  REQUIRE(bytes.size() >= 20);
+  REQUIRE(u32(0) == 0x46546C67u);
+  REQUIRE(u32(4) == 2);
+  REQUIRE(u32(8) == bytes.size());
+  const size_t jl = u32(12);
+  REQUIRE(u32(16) == 0x4E4F534Au);
+  GlbFile g;
+  g.json = nlohmann::json::parse(bytes.substr(20, jl));
+  const size_t b = 20 + jl;
+  REQUIRE(u32(b + 4) == 0x004E4942u);
+  g.bin = bytes.substr(b + 8, u32(b));
+  return g;
+}
+
+std::vector<float> accessor_floats(const GlbFile& g, int index) {
+  const auto& a = g.json["accessors"][static_cast<size_t>(index)];
+  REQUIRE(a["componentType"] == 5126);
+  const auto& v = g.json["bufferViews"][a["bufferView"].get<size_t>()];
+  std::vector<float> out(v["byteLength"].get<size_t>() / 4);
+  std::memcpy(out.data(), g.bin.data() + v["byteOffset"].get<size_t>(), out.size() * 4);
+  return out;
+}
+
+// World positions of every joint node per key, by glTF's rules (T * R per node, parents first), from the
+// file's animation alone: [keys, 3 * nodes].
+Matrix<double> gltf_joint_positions(const GlbFile& g, size_t joints) {
+  const auto& anim = g.json["animations"][0];
+  const std::vector<float> times = accessor_floats(g, anim["samplers"][0]["input"].get<int>());
+  const Index nk = static_cast<Index>(times.size());
+  std::vector<std::vector<float>> rot(joints), tra(joints);
+  for (const auto& ch : anim["channels"]) {
+    const size_t node = ch["target"]["node"].get<size_t>();
+    const auto& s = anim["samplers"][ch["sampler"].get<size_t>()];
+    REQUIRE(s["interpolation"] == "LINEAR");
+    (ch["target"]["path"] == "rotation" ? rot : tra)[node] = accessor_floats(g, s["output"].get<int>());
+  }
+  Matrix<double> out(nk, 3 * static_cast<Index>(joints));
+  std::vector<Eigen::Matrix3d> gr(joints);
+  std::vector<Eigen::Vector3d> gp(joints);
+  for (Index k = 0; k < nk; ++k)
+    for (size_t j = 0; j < joints; ++j) {
+      const auto& node = g.json["nodes"][j];
+      Eigen::Vector3d t(node["translation"][0].get<double>(), node["translation"][1].get<double>(), node["translation"][2].get<double>());
+      if (!tra[j].empty()) t = Eigen::Vector3d(tra[j][3 * k], tra[j][3 * k + 1], tra[j][3 * k + 2]).cast<double>();
+      REQUIRE(rot[j].size() == static_cast<size_t>(4 * nk));
+      const Eigen::Quaterniond q(rot[j][4 * k + 3], rot[j][4 * k], rot[j][4 * k + 1], rot[j][4 * k + 2]);  // stored x, y, z, w
+      CHECK(std::abs(q.norm() - 1) < 1e-6);
+      int parent = -1;
+      for (size_t p = 0; p < joints; ++p)
+        if (g.json["nodes"][p].contains("children"))
+          for (const auto& c : g.json["nodes"][p]["children"])
+            if (c.get<size_t>() == j) parent = static_cast<int>(p);
+      if (parent < 0) {
+        gp[j] = t;
+        gr[j] = q.toRotationMatrix();
+      } else {
+        gp[j] = gp[static_cast<size_t>(parent)] + gr[static_cast<size_t>(parent)] * t;
+        gr[j] = gr[static_cast<size_t>(parent)] * q.toRotationMatrix();
+      }
+      out.block<1, 3>(k, 3 * static_cast<Index>(j)) = gp[j].transpose();
+    }
+  return out;
+}
+
+// The motions the glTF tests export: (what, skeleton, metres per unit).
+std::vector<std::tuple<std::string, Bvh, double>> gltf_cases() {
+  const ImportedMotion m = bandai_smpl22("dataset-2_walk-turn-right_masculine_007", kFps);
+  const Bvh cmu = read_bvh(fcm::test::data_dir() / "cmu" / "bvh" / "131_02.bvh");
+  const Bvh bandai = read_bvh(bandai_bvh("dataset-1_walk_normal_001"));
+  const Bvh mixamo = renamed(bandai, kBandaiToMixamo);
+  return {{"smpl22", smpl22_to_bvh(m.joints), 1.0},
+          {"bandai_as_shipped", bandai, 0.01},
+          {"walk_on_cmu", retarget(m.joints, cmu, auto_rig_map(cmu)).bvh, cmu_joint_map().unit_scale},
+          {"walk_on_mixamo_named", retarget(m.joints, mixamo, auto_rig_map(mixamo)).bvh, 0.01}};
+}
+
+std::string tests_dir() { return fs::path(FCM_TEST_FIXTURES_DIR).parent_path().parent_path().string(); }
+
+}  // namespace
+
+TEST_CASE("glTF export: the file's own nodes, skin and animation put every joint where our FK does", "[gltf]") {
+  TempDir dir;
+  for (const auto& [what, bvh, unit] : gltf_cases()) {
+    INFO(what);
+    GltfOptions opt;
+    opt.unit = unit;
+    const GlbFile g = read_glb(format_glb(bvh, opt));
+    const size_t nj = bvh.joints.size();
+    REQUIRE(g.json["nodes"].size() == nj + 1);  // the joints and the skinned mesh's node
+    for (size_t j = 0; j < nj; ++j) CHECK(g.json["nodes"][j]["name"] == bvh.joints[j].name);
+    CHECK(g.json["skins"][0]["joints"].size() == nj);
+    const Matrix<double> ours = unit * forward_kinematics(bvh);
+    const Matrix<double> theirs = gltf_joint_positions(g, nj);
+    REQUIRE(theirs.rows() == bvh.frames());
+    const double gap = (ours - theirs).cwiseAbs().maxCoeff();
+    report("glTF of " + what + ": joints from the file's animation within " + fmt(gap) + " m of our FK");
+    CHECK(gap < 1e-4);  // float32 keys of coordinates up to ~4 m
+    // The inverse bind matrices undo the first frame's world transforms.
+    const std::vector<float> ibm = accessor_floats(g, g.json["skins"][0]["inverseBindMatrices"].get<int>());
+    REQUIRE(ibm.size() == 16 * nj);
+    for (size_t j = 0; j < nj; ++j) {
+      Eigen::Matrix4d m = Eigen::Map<const Eigen::Matrix4f>(ibm.data() + 16 * j).cast<double>();  // column-major
+      const Eigen::Vector3d p = ours.block<1, 3>(0, 3 * static_cast<Index>(j)).transpose();
+      CHECK((m * p.homogeneous()).head<3>().norm() < 1e-4);  // the joint maps to its own origin
+    }
+    // .gltf and .glb hold the same document.
+    nlohmann::json text = nlohmann::json::parse(format_gltf(bvh, opt));
+    CHECK(text["buffers"][0]["uri"].get<std::string>().rfind("data:application/octet-stream;base64,", 0) == 0);
+    text.erase("buffers");
+    nlohmann::json bin = g.json;
+    bin.erase("buffers");
+    CHECK(text == bin);
+  }
+  // Errors, and nothing half-written.
+  const Bvh ours = std::get<1>(gltf_cases()[0]);
+  CHECK_THROWS_WITH(write_gltf(dir / "x.fbx", ours), Contains("expected a .gltf or .glb file name"));
+  GltfOptions bad;
+  bad.unit = 0;
+  CHECK_THROWS_AS(write_gltf(dir / "x.glb", ours, bad), fcm::ConfigError);
+  CHECK(dir.entry_count() == 0);
+  write_gltf(dir / "x.GLB", ours);
+  CHECK(read_glb(fcm::read_file_bytes(dir / "x.GLB")).json["asset"]["version"] == "2.0");
+}
+
+TEST_CASE("The Khronos glTF validator finds no error in our .gltf and .glb files (SKIPPED when it is not installed)", "[gltf][validator]") {
+  const std::string script = tests_dir() + "/gltf/validate.mjs";
+  if (std::system("command -v node > /dev/null 2>&1") != 0 || !fs::exists(tests_dir() + "/gltf/node_modules/gltf-validator")) {
+    WARN("SKIPPED: the glTF validator is not installed (node and tests/gltf/node_modules: scripts/setup.sh)");
+    return;
+  }
+  TempDir dir;
+  std::string cmd = "node '" + script + "'";
+  for (const auto& [what, bvh, unit] : gltf_cases()) {
+    GltfOptions opt;
+    opt.unit = unit;
+    write_gltf(dir / (what + ".glb"), bvh, opt);
+    write_gltf(dir / (what + ".gltf"), bvh, opt);
+    cmd += " '" + (dir / (what + ".glb")).string() + "' '" + (dir / (what + ".gltf")).string() + "'";
+  }
+  cmd += " > '" + (dir / "validator.log").string() + "' 2>&1";
+  const int rc = std::system(cmd.c_str());
+  std::ifstream logf(dir / "validator.log");
+  const std::string log((std::istreambuf_iterator<char>(logf)), std::istreambuf_iterator<char>());
+  report("glTF validator:\n" + log);
+  INFO(log);
+  CHECK(rc == 0);
+  // One line per file, each "0 errors, 0 warnings, ..." (warnings would be things a viewer may get wrong).
+  size_t clean = 0;
+  for (size_t at = log.find(": 0 errors, 0 warnings, "); at != std::string::npos; at = log.find(": 0 errors, 0 warnings, ", at + 1)) ++clean;
+  CHECK(clean == 2 * gltf_cases().size());
+}
+
+TEST_CASE("Blender's glTF importer places every joint within 1 mm of our FK (SKIPPED when blender is not installed)", "[gltf][blender]") {
+  if (blender_missing()) {
+    WARN("SKIPPED: blender is not installed (Debian package 'blender'); tests/blender/import_gltf.py was not run");
+    return;
+  }
+  TempDir dir;
+  const auto cases = gltf_cases();
+  std::string cmd = "blender -b --factory-startup --python-exit-code 1 --python '" + tests_dir() + "/blender/import_gltf.py' --";
+  for (size_t k = 0; k < cases.size(); ++k) {
+    const auto& [what, bvh, unit] = cases[k];
+    GltfOptions opt;
+    opt.unit = unit;
+    const fs::path file = dir / (what + (k % 2 ? ".gltf" : ".glb"));
+    write_gltf(file, bvh, opt);
+    cmd += " '" + file.string() + "' " + std::to_string(1.0 / bvh.frame_time) + " '" + (dir / (what + ".npy")).string() + "'";
+  }
+  cmd += " > '" + (dir / "blender.log").string() + "' 2>&1";
+  const int rc = std::system(cmd.c_str());
+  std::ifstream logf(dir / "blender.log");
+  const std::string log((std::istreambuf_iterator<char>(logf)), std::istreambuf_iterator<char>());
+  INFO("blender output:\n" << log);
+  REQUIRE(rc == 0);
+  for (const auto& [what, bvh, unit] : cases) {
+    INFO(what);
+    const fs::path out = dir / (what + ".npy");
+    const auto a = fcm::load_npy<double>(out);
+    std::ifstream names_file(out.string() + ".names.txt");
+    std::vector<std::string> names;
+    for (std::string n; std::getline(names_file, n);)
+      if (!n.empty()) names.push_back(n);
+    REQUIRE(names.size() == bvh.joints.size());
+    const Index nb = static_cast<Index>(names.size());
+    REQUIRE(a.shape == std::vector<Index>{bvh.frames(), nb, 3});
+    const Matrix<double> ours = unit * forward_kinematics(bvh);
+    double worst = 0;
+    for (Index n = 0; n < nb; ++n) {
+      const int idx = bvh.find(names[static_cast<size_t>(n)]);
+      REQUIRE(idx >= 0);
+      for (Index f = 0; f < bvh.frames(); ++f)
+        for (int x = 0; x < 3; ++x)
+          worst = std::max(worst, std::abs(a.data[static_cast<size_t>((f * nb + n) * 3 + x)] - ours(f, 3 * idx + x)));
+    }
+    report("blender glTF import of " + what + ": max |blender - ours| = " + fmt(worst) + " m over " + std::to_string(bvh.frames()) + " frames");
+    CHECK(worst < 1e-3);
   }
 }

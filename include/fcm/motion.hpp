@@ -8,6 +8,7 @@
 #include "fcm/motion/edit.hpp"
 #include "fcm/motion/facing.hpp"
 #include "fcm/motion/foot_contact.hpp"
+#include "fcm/motion/gltf_export.hpp"
 #include "fcm/motion/features.hpp"
 #include "fcm/motion/quaternion.hpp"
 #include "fcm/motion/recover.hpp"
