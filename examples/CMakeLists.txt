@@ -5,7 +5,8 @@ find_package(CLI11 2.1 REQUIRED CONFIG)
 
 # One source file per command (cli/main.cpp lists them); what they share is in cli/common.{hpp,cpp}; the 40
 # model types generate, check-prompts and evaluate-generation load in cli/load_model.cpp.
-set(fcm_tool_first_motion cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/generate.cpp cli/load_model.cpp)
+set(fcm_tool_first_motion cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/generate.cpp cli/load_model.cpp
+  cli/rig.cpp cli/retarget.cpp)
 set(fcm_tool_other_commands cli/train.cpp cli/reconstruct.cpp cli/evaluate.cpp cli/check_prompts.cpp
   cli/prepare_dataset.cpp cli/evaluation.cpp cli/variant_configs.cpp)
 # Compiled as two unity translation units, one per core: each command file alone re-parses CLI11, Eigen and
@@ -20,12 +21,12 @@ if(FCM_TOOL_GENERATE_ONLY)
   target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_GENERATE_ONLY)
   # ~30 s of commands beside ~75 s of model types (one core each, -O3).
   set_source_files_properties(cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/generate.cpp
-    PROPERTIES UNITY_GROUP tool_a)
+    cli/rig.cpp cli/retarget.cpp PROPERTIES UNITY_GROUP tool_a)
   set_source_files_properties(cli/load_model.cpp PROPERTIES UNITY_GROUP tool_b)
 else()
   add_executable(flowcomotion ${fcm_tool_first_motion} ${fcm_tool_other_commands})
   set_source_files_properties(cli/main.cpp cli/common.cpp cli/convert.cpp cli/view.cpp cli/train.cpp
-    cli/evaluation.cpp PROPERTIES UNITY_GROUP tool_a)
+    cli/evaluation.cpp cli/rig.cpp cli/retarget.cpp PROPERTIES UNITY_GROUP tool_a)
   set_source_files_properties(cli/reconstruct.cpp cli/evaluate.cpp cli/generate.cpp cli/load_model.cpp
     cli/check_prompts.cpp cli/prepare_dataset.cpp cli/variant_configs.cpp PROPERTIES UNITY_GROUP tool_b)
 endif()
@@ -101,6 +102,11 @@ if(FCM_BUILD_TESTS)
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/control_test.py
       --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
   set_tests_properties(cli_control PROPERTIES TIMEOUT 300)
+  # retarget and generate --target: motion on the Bandai, CMU and a Mixamo-named rig, maps, glTF, error paths.
+  add_test(NAME cli_retarget
+    COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/retarget_test.py
+      --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
+  set_tests_properties(cli_retarget PROPERTIES TIMEOUT 300)
   # The README's main job: scripts/demo.sh on a copy of the project (its own generate-only build), BVH and HTML out.
   add_test(NAME demo_first_motion
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/demo_test.py --source ${PROJECT_SOURCE_DIR})

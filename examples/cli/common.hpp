@@ -52,6 +52,7 @@ struct UsageError : std::runtime_error {
 // that runs it once parsing has succeeded.
 void add_convert(CLI::App& app);
 void add_view(CLI::App& app);
+void add_retarget(CLI::App& app);  // retarget.cpp
 void add_train(CLI::App& app);
 void add_reconstruct(CLI::App& app);
 void add_evaluate(CLI::App& app);

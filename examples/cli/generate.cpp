@@ -9,6 +9,10 @@
 //   .bvh    the SMPL-22 skeleton (fcm/motion/bvh_export.hpp), 20 fps
 //   .npy    joints (T, 22, 3) float32 metres; with --features the HumanML3D features (T, 263) float32
 //   .html   the self-contained viewer, captioned with the text
+//   .gltf / .glb   glTF 2.0 (fcm/motion/gltf_export.hpp): the skeleton, a skin with bone geometry, the animation
+// --target RIG.bvh [--map FILE | --preset NAME] [--units U] [--up y|z] puts the motion on that rig
+// (fcm/motion/retarget.hpp, docs/retarget.md): .bvh, .gltf, .glb and .html outputs are the rig animated at its
+// own rate; .npy outputs stay SMPL-22 joints (or features).
 // With --batch N > 1, sample k goes to FILE with "_k" before the extension: out.bvh -> out_0.bvh, out_1.bvh.
 // --steps (default: the run's flow.sample_steps), --solver (default: the run's flow.solver) and --cfg (the
 // guidance scale, default the run's flow.cfg_scale) change the sampler, not the model. A progress bar of the
@@ -33,8 +37,10 @@
 // so a failure leaves no output (nor temporary file) behind. Same inputs, seed and --threads: byte-identical
 // files.
 #include "common.hpp"
+#include "rig.hpp"
 
 #include "fcm/io/atomic_file.hpp"
+#include "fcm/motion/bvh_export.hpp"
 #include "fcm/model.hpp"
 #include "fcm/motion/skeleton.hpp"
 #include "fcm/text/vocabulary.hpp"
@@ -139,6 +145,7 @@ struct GenerateArgs {
   std::string edit_joints = "upper";
   std::optional<std::string> edit_range;  // A:B seconds
   Index blend = 8;
+  RigArgs rig;  // --target RIG.bvh and its map
 };
 
 // The SECONDS of --segment number i + 1, as a number.
@@ -191,7 +198,7 @@ void run_generate(const GenerateArgs& a) {
     // nothing here grows with --batch before the model has said the batch fits (Model::generation_bytes).
     std::set<std::string> seen;
     for (const std::string& o : a.out) {
-      check_output(o, {".bvh", ".npy", ".html"}, "--out must be a .bvh, .html, .npy file");
+      check_output(o, {".bvh", ".npy", ".html", ".gltf", ".glb"}, "--out must be a .bvh, .html, .npy, .gltf or .glb file");
       if (!seen.insert(fs::weakly_canonical(o).string()).second) throw UsageError("--out " + o + " is given twice");
     }
   }
@@ -242,6 +249,15 @@ void run_generate(const GenerateArgs& a) {
     throw UsageError("--seconds " + std::to_string(*a.seconds) + ": must be a finite number > 0");
   if (a.cfg && !(std::isfinite(*a.cfg) && *a.cfg >= 0))
     throw UsageError("--cfg " + std::to_string(*a.cfg) + ": must be a finite number >= 0");
+
+  // The rig first: a bad --target or map is reported before the model loads.
+  const bool on_rig = a.rig.target || a.rig.map || a.rig.preset || a.rig.units || a.rig.up != "y" || a.rig.keep_channel_orders;
+  std::optional<Rig> rig;
+  if (on_rig) {
+    rig = load_rig(a.rig);
+    if (std::none_of(a.out.begin(), a.out.end(), [](const std::string& o) { return lower_extension(o) != ".npy"; }))
+      throw UsageError("--target puts the motion on the rig in .bvh, .gltf, .glb and .html outputs, and no --out is one");
+  }
 
   fcm::AnyModel model = load_model(a.model, a.solver);
   model.set_threads(a.threads);
@@ -386,9 +402,20 @@ void run_generate(const GenerateArgs& a) {
           else
             save_joints_npy(p, g.joints);
         });
+      } else if (rig) {
+        const fcm::motion::RetargetResult r = retarget_onto(*rig, g.joints, fcm::motion::kFps, 0.0);
+        const std::string bytes = animated_output(file, r.bvh, rig->unit, rig->options.axes.transpose(), g.caption);
+        staged.add(file, [bytes](const fs::path& p) { fcm::write_file_atomically(p, bytes); });
+        if (!a.quiet && k == 0) std::cerr << "flowcomotion: " << file << ": " << describe_retarget(*rig, r) << std::endl;
       } else if (ext == ".bvh") {
         const std::string text = bvh_text(g.joints);
         staged.add(file, [&](const fs::path& p) { fcm::write_file_atomically(p, text); });
+      } else if (ext == ".gltf" || ext == ".glb") {
+        fcm::motion::ExportOptions eo;
+        eo.fps = fcm::motion::kFps;
+        const std::string bytes =
+            animated_output(file, fcm::motion::smpl22_to_bvh(g.joints, eo), 1.0, Eigen::Matrix3d::Identity(), g.caption);
+        staged.add(file, [bytes](const fs::path& p) { fcm::write_file_atomically(p, bytes); });
       } else {
         const std::string html = viewer_html(g.joints, g.caption, "flowcomotion: " + g.caption);
         staged.add(file, [&](const fs::path& p) { fcm::write_file_atomically(p, html); });
@@ -416,7 +443,7 @@ void run_generate(const GenerateArgs& a) {
 void add_generate(CLI::App& app) {
   auto a = std::make_shared<GenerateArgs>();
   CLI::App* cmd =
-      app.add_subcommand("generate", "generate motions from text with a trained model; write .bvh, .npy or .html");
+      app.add_subcommand("generate", "generate motions from text with a trained model; write .bvh, .npy, .html, .gltf or .glb");
   cmd->add_option("--text", a->text, "what the motion shows, e.g. \"a person walks forward, then turns left\"");
   cmd->add_option("--segment", a->segments,
                   "TEXT SECONDS: one part of a long motion (repeat, in order; instead of --text): each part "
@@ -457,7 +484,8 @@ void add_generate(CLI::App& app) {
   add_skeleton_option(*cmd, a->skeleton);
   cmd->add_option("--blend", a->blend, "frames over which the new part is blended onto the prefix or the keyframes (default 8)")
       ->check(CLI::Range(Index(0), Index(200)));
-  cmd->add_option("--out", a->out, "output .bvh, .npy or .html (repeat for several)")->required();
+  add_rig_options(*cmd, a->rig, false);
+  cmd->add_option("--out", a->out, "output .bvh, .npy, .html, .gltf or .glb (repeat for several)")->required();
   cmd->callback([a] { run_generate(*a); });
 }
 

@@ -1,6 +1,7 @@
 // flowcomotion: the command-line tool. One file per command, each registering itself with add_<command>:
 //   convert        convert.cpp        a motion between BVH, SMPL-22 joints and HumanML3D features
-//   view           view.cpp           a self-contained HTML viewer of a motion
+//   view           view.cpp           a self-contained HTML viewer of a motion (or of several side by side)
+//   retarget       retarget.cpp       a motion put on another skeleton (any BVH rig), as BVH, glTF or HTML
 //   train          train.cpp          representation stages 1 and 2, the text encoder and flow head (stage 3)
 //   reconstruct    reconstruct.cpp    a motion encoded and decoded by a trained run
 //   evaluate       evaluate.cpp       reconstruction metrics of a trained run over a Bandai split, as JSON
@@ -11,7 +12,7 @@
 //   evaluate-generation evaluation.cpp FID, R-precision, MM-Dist, Diversity, MModality of generated motions
 // What they share (motion inputs and outputs, options, run directories) is declared in common.hpp.
 //
-// A build configured with -DFCM_TOOL_GENERATE_ONLY=ON (scripts/demo.sh) has convert, view and generate only: it
+// A build configured with -DFCM_TOOL_GENERATE_ONLY=ON (scripts/demo.sh) has convert, view, retarget and generate only: it
 // compiles in half the time of the whole tool (docs/benchmarks.md, "Time to the first motion").
 //
 // Exit status: 0 success; 1 bad input data or a file that cannot be read or written; 2 bad usage (unknown
@@ -75,7 +76,7 @@ int main(int argc, char** argv) {
       "Inputs: IN.bvh (needs --skeleton), IN.npy of shape (T, 22, 3) (SMPL-22 joints, metres, Y up, 20 fps) or\n"
       "(T, 263) (HumanML3D features). Exit status: 0 ok, 1 bad data or I/O, 2 bad usage. Outputs are written\n"
       "atomically: on failure nothing is created and an existing OUT is left as it was.");
-  for (void (*add)(CLI::App&) : {fcm_cli::add_convert, fcm_cli::add_view, fcm_cli::add_generate,
+  for (void (*add)(CLI::App&) : {fcm_cli::add_convert, fcm_cli::add_view, fcm_cli::add_retarget, fcm_cli::add_generate,
 #ifndef FCM_TOOL_GENERATE_ONLY
                                  fcm_cli::add_train, fcm_cli::add_reconstruct, fcm_cli::add_evaluate,
                                  fcm_cli::add_check_prompts, fcm_cli::add_prepare_dataset, fcm_cli::add_train_evaluator,

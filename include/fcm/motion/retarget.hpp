@@ -390,6 +390,30 @@ inline RigMap auto_rig_map(const Bvh& bvh, std::array<int, kNumJoints> given = [
   return m;
 }
 
+// Metres per unit of a rig, guessed from its leg length (hip -> knee -> ankle, both sides averaged; a human's
+// is about 0.8 m): the unit among metres, centimetres, millimetres, inches and the CMU files' (1/0.45) inch
+// that makes it closest to 0.8 m (by ratio). Tells apart the units of every rig we have files of.
+inline double guess_metres_per_unit(const Bvh& bvh, const RigMap& map) {
+  const std::vector<Eigen::Vector3d> rest = retarget_detail::rest_positions(bvh);
+  double leg = 0;
+  for (auto [h, k, a] : {std::array<int, 3>{1, 4, 7}, std::array<int, 3>{2, 5, 8}}) {
+    const int th = map.joint[static_cast<size_t>(h)], tk = map.joint[static_cast<size_t>(k)], ta = map.joint[static_cast<size_t>(a)];
+    if (th < 0 || tk < 0 || ta < 0) throw ConfigError("guess_metres_per_unit: the rig map lacks a hip, knee or ankle");
+    leg += 0.5 * ((rest[static_cast<size_t>(tk)] - rest[static_cast<size_t>(th)]).norm() +
+                  (rest[static_cast<size_t>(ta)] - rest[static_cast<size_t>(tk)]).norm());
+  }
+  if (!(leg > 0)) throw ConfigError("guess_metres_per_unit: the rig's legs have zero length");
+  double best = 1, err = std::numeric_limits<double>::infinity();
+  for (double u : {1.0, 0.01, 0.001, 0.0254, 0.0254 / 0.45}) {
+    const double e = std::abs(std::log(leg * u / 0.8));
+    if (e < err) {
+      err = e;
+      best = u;
+    }
+  }
+  return best;
+}
+
 struct RetargetOptions {
   double source_fps = kFps;                            // rate of the input joints
   double fps = 0;                                      // output rate; <= 0: the template's own

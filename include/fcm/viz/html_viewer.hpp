@@ -7,8 +7,8 @@
 // which is how the viewer is tested).
 //
 // What the page shows: the caption, the skeleton (bones coloured by side: left blue, right red, centre grey;
-// a circle for the head above a joint named "head") with its shadow on a ground grid, play/pause, a frame
-// slider and the frame/time readout. Playback runs at `fps` and loops; it is driven by timers against the
+// a circle for the head above every joint named "head": several figures side by side get one each) with its
+// shadow on a ground grid, play/pause, a frame slider and the frame/time readout. Playback runs at `fps` and loops; it is driven by timers against the
 // clock, not requestAnimationFrame, so it also runs in a headless browser under a virtual-time budget. The
 // camera orbits its target by mouse drag (or touch), zooms with the wheel, and by default follows the root
 // in the ground plane (a checkbox turns that off); double click resets it. Keys: space plays/pauses,
@@ -103,6 +103,7 @@ inline void append_number(std::string& out, double v) {
 
 // Which side of the body a joint is on, from its name: -1 right, +1 left, 0 centre (or unnamed).
 inline int side_of(std::string_view name) {
+  if (const size_t colon = name.rfind(':'); colon != std::string_view::npos) name.remove_prefix(colon + 1);  // "mixamorig:"
   auto starts = [&](std::string_view p) { return name.substr(0, p.size()) == p; };
   auto ends = [&](std::string_view p) { return name.size() >= p.size() && name.substr(name.size() - p.size()) == p; };
   if (starts("left") || starts("Left") || ends("_L") || ends("_l") || ends(".L")) return 1;
@@ -110,14 +111,15 @@ inline int side_of(std::string_view name) {
   return 0;
 }
 
-// The joint named "head" (any case), or -1.
-inline int head_of(const std::vector<std::string>& names) {
+// The joints named "head" (any case, after a namespace such as "mixamorig:"): one per figure drawn.
+inline std::vector<int> heads_of(const std::vector<std::string>& names) {
+  std::vector<int> out;
   for (size_t j = 0; j < names.size(); ++j) {
-    std::string n = names[j];
+    std::string n = names[j].substr(names[j].rfind(':') == std::string::npos ? 0 : names[j].rfind(':') + 1);
     for (char& c : n) c = static_cast<char>(c >= 'A' && c <= 'Z' ? c - 'A' + 'a' : c);
-    if (n == "head") return static_cast<int>(j);
+    if (n == "head") out.push_back(static_cast<int>(j));
   }
-  return -1;
+  return out;
 }
 
 inline constexpr std::string_view kViewerStyle = R"CSS(
@@ -284,8 +286,8 @@ inline constexpr std::string_view kViewerScript = R"JS(
       ctx.beginPath(); ctx.arc(s[0], s[1], r, 0, 2 * Math.PI); ctx.fill();
     }
     // A joint named "head" is at the skull base (SMPL, Bandai): a circle just above it reads as a head.
-    if (D.head >= 0) {
-      const c = toCamera([px(t, D.head), py(t, D.head) + 0.09, pz(t, D.head)]);
+    for (const h of D.heads) {
+      const c = toCamera([px(t, h), py(t, h) + 0.09, pz(t, h)]);
       if (c[2] >= NEAR) {
         const s = toScreen(c);
         ctx.fillStyle = "#e5e7eb"; ctx.strokeStyle = "#4b5563"; ctx.lineWidth = 2;
@@ -427,7 +429,10 @@ std::string render_html_viewer(const Eigen::MatrixBase<Derived>& joints, const s
   data += "],\"side\":[";
   for (Index j = 0; j < J; ++j)
     data += (j ? "," : "") + std::to_string(names.empty() ? 0 : detail::side_of(names[static_cast<size_t>(j)]));
-  data += "],\"head\":" + std::to_string(detail::head_of(names)) + ",\"names\":[";
+  data += "],\"heads\":[";
+  const std::vector<int> heads = detail::heads_of(names);
+  for (size_t k = 0; k < heads.size(); ++k) data += (k ? "," : "") + std::to_string(heads[k]);
+  data += "],\"names\":[";
   for (size_t j = 0; j < names.size(); ++j) data += (j ? "," : "") + detail::json_string(names[j]);
   data += "],\"positions\":[";
   data.reserve(data.size() + static_cast<size_t>(frames * J * 3 * 8));
