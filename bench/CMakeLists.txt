@@ -12,3 +12,6 @@ fcm_add_benchmark(fcm_bench bench_layers.cpp)       # every layer at the paper's
 fcm_add_benchmark(fcm_bench_repr bench_repr.cpp)    # encoder / decoder forward and backward
 fcm_add_benchmark(fcm_bench_flow bench_flow.cpp)    # flow head: one velocity evaluation, a 40-step CFG sample
 fcm_add_benchmark(fcm_bench_train bench_train.cpp)  # training steps: the flow head at batch 64
+fcm_add_benchmark(fcm_bench_motion bench_motion.cpp)  # retargeting, rig maps, BVH and glTF writing (real clips)
+set(FCM_BENCH_DATA_DIR "${PROJECT_SOURCE_DIR}/../shared/data" CACHE PATH "Motion data for the motion benchmarks (FCM_DATA_DIR overrides)")
+target_compile_definitions(fcm_bench_motion PRIVATE FCM_BENCH_DATA_DIR="${FCM_BENCH_DATA_DIR}")

@@ -909,6 +909,7 @@ TEST_CASE("Onto the CMU rig: every limb bone points as the source's, the root pa
     const Bvh cmu = read_bvh(file);
     RetargetOptions opt;
     opt.fps = kFps;  // compare frame by frame (the template's own rate, 120 fps, is checked below)
+    opt.plant_feet = false;  // the path exactly s times the source's (planted feet: below)
     const RetargetResult r = retarget(m.joints, cmu, auto_rig_map(cmu), opt, file.string());
     const ImportedMotion back = import_smpl22(r.bvh, cmu_joint_map(), ImportOptions{0, {}}, file.string());
     REQUIRE(back.joints.rows() == m.joints.rows());
@@ -950,6 +951,31 @@ TEST_CASE("Onto the CMU rig: every limb bone points as the source's, the root pa
     }
     report(std::string("retarget onto CMU ") + cmu_file + ": facing within " + fmt(worst_yaw) + " degrees of the source's");
     CHECK(worst_yaw < 10.0);
+    // Planted feet: where the source's toe is low and slow, the target's toe moves as the source's (scaled);
+    // without the correction it drifts about twice as fast.
+    auto planted_speed = [&](const Matrix<double>& j) {
+      double sum = 0;
+      int n = 0;
+      double low = 1e9;
+      for (Index f = 0; f < m.joints.rows(); ++f) low = std::min({low, m.joints(f, 31), m.joints(f, 34)});
+      for (Index f = 1; f < m.joints.rows(); ++f)
+        for (int t : {10, 11}) {
+          auto step = [&](const Matrix<double>& x) { return std::hypot(x(f, 3 * t) - x(f - 1, 3 * t), x(f, 3 * t + 2) - x(f - 1, 3 * t + 2)); };
+          if (m.joints(f, 3 * t + 1) < low + 0.05 && m.joints(f - 1, 3 * t + 1) < low + 0.05 && step(m.joints) * kFps < 0.25) {
+            sum += step(j);
+            ++n;
+          }
+        }
+      return sum / n;
+    };
+    RetargetOptions planted;
+    planted.fps = kFps;
+    const ImportedMotion fixed = import_smpl22(retarget(m.joints, cmu, auto_rig_map(cmu), planted).bvh, cmu_joint_map(), ImportOptions{0, {}});
+    const double src_speed = planted_speed(m.joints), drift = planted_speed(back.joints), kept = planted_speed(fixed.joints);
+    report(std::string("retarget onto CMU ") + cmu_file + ": planted toes move " + fmt(100 * src_speed) + " cm/frame in the source, " +
+           fmt(100 * drift) + " on the rig with the scaled path alone, " + fmt(100 * kept) + " with plant_feet");
+    CHECK(kept < 1.2 * ratio * src_speed);
+    CHECK(drift > 1.5 * kept);
     // At the template's own rate.
     const RetargetResult own = retarget(m.joints, cmu, auto_rig_map(cmu), RetargetOptions{}, file.string());
     CHECK(own.fps == Approx(120.0));

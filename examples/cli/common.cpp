@@ -25,6 +25,7 @@
 #include "fcm/motion/bvh_export.hpp"
 #include "fcm/motion/bvh_map.hpp"
 #include "fcm/motion/features.hpp"
+#include "fcm/motion/retarget.hpp"
 #include "fcm/motion/skeleton.hpp"
 #include "fcm/viz/html_viewer.hpp"
 
@@ -71,10 +72,27 @@ Motion read_npy_motion(const std::string& path, std::optional<double> fps) {
   return m;
 }
 
-// BVH import through the skeleton presets of fcm/motion/bvh_map.hpp (FK, joint map, units, resampling).
+}  // namespace
+
+motion::JointMap skeleton_joint_map(const motion::Bvh& bvh, const std::string& skeleton, const std::string& path) {
+  if (skeleton != "auto") return motion::joint_map_preset(skeleton);
+  // Any rig: the joints found from its names and hierarchy, its units from its leg length (docs/retarget.md).
+  const motion::RigMap rig = motion::auto_rig_map(bvh);
+  try {
+    motion::check_rig_map(bvh, rig, path);
+  } catch (const fcm::ConfigError& e) {
+    throw fcm::FormatError(std::string("--skeleton auto: ") + e.what());
+  }
+  return motion::import_map_from_rig(bvh, rig, motion::guess_metres_per_unit(bvh, rig), path);
+}
+
+namespace {
+
+// BVH import through the skeleton presets of fcm/motion/bvh_map.hpp (FK, joint map, units, resampling), or
+// any rig with --skeleton auto.
 Motion read_bvh_motion(const std::string& path, const std::string& skeleton, std::optional<double> fps) {
-  const motion::JointMap map = motion::joint_map_preset(skeleton);
   motion::Bvh bvh = motion::read_bvh(path);
+  const motion::JointMap map = skeleton_joint_map(bvh, skeleton, path);
   if (fps) bvh.frame_time = 1.0 / *fps;
   motion::ImportOptions opt;
   opt.target_fps = kRate;
@@ -98,8 +116,10 @@ void add_input_option(CLI::App& app, std::string& in) {
 }
 
 void add_skeleton_option(CLI::App& app, std::optional<std::string>& skeleton) {
-  add_optional(app, "--skeleton", skeleton, "skeleton preset of a .bvh input")
-      ->check(CLI::IsMember({"bandai", "cmu", "smpl22"}));
+  add_optional(app, "--skeleton", skeleton,
+               "skeleton of a .bvh input: a preset (bandai, cmu, smpl22) or auto (any rig: joints from its names and "
+               "hierarchy, units from its legs; docs/retarget.md)")
+      ->check(CLI::IsMember({"bandai", "cmu", "smpl22", "auto"}));
 }
 
 void add_fps_option(CLI::App& app, std::optional<double>& fps) {
@@ -230,7 +250,7 @@ Motion read_motion(const std::string& path, const std::optional<std::string>& sk
     throw UsageError(path + ": unknown input type '" + ext + "' (expected a .bvh or .npy file)");
   if (!fs::exists(path)) throw fcm::IoError(path + ": no such file");
   if (ext == ".bvh") {
-    if (!skeleton) throw UsageError(path + ": a .bvh input needs --skeleton {bandai|cmu|smpl22}");
+    if (!skeleton) throw UsageError(path + ": a .bvh input needs --skeleton {bandai|cmu|smpl22|auto}");
     return read_bvh_motion(path, *skeleton, fps);
   }
   if (skeleton) throw UsageError("--skeleton applies only to .bvh input, not to " + path);

@@ -32,7 +32,11 @@
 // Declared inside the ABI namespace, where the library defines them (include/fcm/core/abi.hpp).
 namespace fcm::inline FCM_ABI {
 class AnyModel;
-namespace motion { class Normalizer; }
+namespace motion {
+class Normalizer;
+struct Bvh;
+struct JointMap;
+}  // namespace motion
 namespace run { struct TrainConfig; }
 namespace eval { struct ClipReconstruction; }
 }  // namespace fcm::inline FCM_ABI
@@ -126,6 +130,8 @@ struct Motion {
 // IN.bvh through the named skeleton preset (required), or IN.npy of shape (T, 22, 3) or (T, 263); --fps is
 // the input's frame rate (common.cpp spells out the rules).
 Motion read_motion(const std::string& path, const std::optional<std::string>& skeleton, std::optional<double> fps);
+// The importer's map of --skeleton NAME for `bvh` (read from `path`): a preset, or "auto" for any rig.
+fcm::motion::JointMap skeleton_joint_map(const fcm::motion::Bvh& bvh, const std::string& skeleton, const std::string& path);
 Matrix<double> to_joints(const Motion& m);
 Matrix<double> read_target_skeleton(const std::string& path);  // a (22, 3) pose for --target-skeleton
 Matrix<double> first_frame_pose(const Matrix<double>& joints);  // frame 0 of joints [T, 66] as (22, 3)

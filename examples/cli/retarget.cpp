@@ -36,14 +36,15 @@ void run_retarget(const RetargetArgs& a) {
   Matrix<double> joints;
   double source_fps = fcm::motion::kFps;
   if (lower_extension(a.in) == ".bvh") {
-    if (!a.skeleton) throw UsageError(a.in + ": a .bvh input needs --skeleton {bandai|cmu|smpl22}");
+    if (!a.skeleton) throw UsageError(a.in + ": a .bvh input needs --skeleton {bandai|cmu|smpl22|auto}");
     if (a.in_fps) throw UsageError("--in-fps applies to .npy joints; a .bvh input has its Frame Time");
     if (!fs::exists(a.in)) throw fcm::IoError(a.in + ": no such file");
     fcm::motion::ImportOptions keep;
     keep.target_fps = 0;  // the clip's own rate
     fcm::motion::ImportedMotion m;
     try {
-      m = fcm::motion::read_bvh_smpl22(a.in, fcm::motion::joint_map_preset(*a.skeleton), keep);
+      const fcm::motion::Bvh source = fcm::motion::read_bvh(a.in);
+      m = fcm::motion::import_smpl22(source, skeleton_joint_map(source, *a.skeleton, a.in), keep, a.in);
     } catch (const fcm::FormatError& e) {
       throw fcm::FormatError("--skeleton " + *a.skeleton + ": " + e.what());
     }

@@ -4,7 +4,8 @@
   - Bandai -> the CMU rig -> the Bandai rig keeps every limb bone's direction (knees, ankles, toes, elbows,
     wrists within 0.1 degree) and the pelvis path within 2 cm;
   - a rig with Mixamo names (the Bandai rig's joints renamed in its text) is recognised without a map and gets
-    the same channels as the Bandai rig; --fps sets the output's rate;
+    the same channels as the Bandai rig; --skeleton auto reads clips of such a rig (and of the CMU rig) into the
+    same SMPL-22 joints as their presets; --fps sets the output's rate;
   - a rig whose feet have unknown names is refused naming the missing joint; a JSON --map that names the
     ankles fixes it; a malformed map names the file and the field;
   - generate --target writes the CMU rig's hierarchy in .bvh, and .glb that the Khronos validator passes
@@ -107,6 +108,18 @@ with tempfile.TemporaryDirectory() as tmp:
     run("retarget", "--quiet", "--skeleton", "bandai", "--target", t("mixamo.bvh"), WALK, t("on_mixamo.bvh"))
     check(os.path.exists(t("on_mixamo.bvh")) and motion_section(t("on_mixamo.bvh")) == motion_section(t("self.bvh")),
           "the Mixamo-named rig gets the Bandai rig's channels")
+    # --skeleton auto reads a clip of any rig: the Mixamo-named clip and a CMU clip read as their presets do.
+    with open(WALK) as f:
+        walk_text = f.read()
+    with open(t("walk_mixamo.bvh"), "w") as f:
+        f.write(re.sub(r"^(\s*(?:ROOT|JOINT)\s+)(\S+)", lambda m: m.group(1) + "mixamorig:" + names[m.group(2)], walk_text, flags=re.M))
+    auto = joints(tmp, t("walk_mixamo.bvh"), "auto", "walk_auto")
+    check(auto.shape == original.shape and np.array_equal(auto, original), "--skeleton auto on the Mixamo-named clip = --skeleton bandai")
+    cmu_auto, cmu_preset = joints(tmp, CMU_RIG, "auto", "cmu_auto"), joints(tmp, CMU_RIG, "cmu", "cmu_preset")
+    check(cmu_auto.shape == cmu_preset.shape and np.abs(cmu_auto - cmu_preset).max() < 1e-6, "--skeleton auto on a CMU clip = --skeleton cmu")
+    run("retarget", "--quiet", "--skeleton", "auto", "--target", CMU_RIG, t("walk_mixamo.bvh"), t("mixamo_on_cmu.bvh"))
+    check(os.path.exists(t("mixamo_on_cmu.bvh")) and motion_section(t("mixamo_on_cmu.bvh")) == motion_section(t("cmu.bvh")),
+          "a Mixamo-named clip read with --skeleton auto retargets as the Bandai clip does")
     run("retarget", "--quiet", "--skeleton", "bandai", "--fps", "24", "--target", BANDAI_RIG, WALK, t("fps24.bvh"))
     check(os.path.exists(t("fps24.bvh")) and "Frame Time: 0.041666" in open(t("fps24.bvh")).read(), "--fps 24 writes 1/24 s frames")
 

@@ -170,7 +170,15 @@ inline NumberStatus parse_number(std::string_view t, double& out) {
   return NumberStatus::ok;
 }
 
-inline std::string quote_token(std::string_view t) { return "'" + std::string(t) + "'"; }
+// Appended piece by piece: GCC 12 at -O3 warns (-Wrestrict, a false positive) on "'" + std::string(t).
+inline std::string quote_token(std::string_view t) {
+  std::string s;
+  s.reserve(t.size() + 2);
+  s += '\'';
+  s.append(t);
+  s += '\'';
+  return s;
+}
 
 // Lines (LF, CRLF or lone CR terminated) and a token cursor over them. Tokens are maximal runs of
 // non-whitespace; the cursor remembers the line of the token it last returned.

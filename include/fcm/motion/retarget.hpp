@@ -44,11 +44,12 @@
 // chain bones do. Every mapped bone of the target points exactly where the source's does whatever its
 // length, and a same-rig round trip is exact for every mapped joint.
 //
-// Root motion. The pelvis joint is placed at s * A * p_pelvis(t) + c * up, where A turns our axes into the
-// target's (RetargetOptions::axes), s = the target's leg length / the source's (hip -> knee -> ankle, both
-// sides averaged; target units per metre, so the units follow), and the constant c stands the feet on the
-// floor: the lowest mapped ankle or toe over the clip is at s times the source's lowest (above
-// source_ground) above target_ground. It is written into the root's position channels, or the pelvis's own
+// Root motion. The pelvis joint is placed at s * A * p_pelvis(t) + c * up + d(t), where A turns our axes into
+// the target's (RetargetOptions::axes), s = the target's leg length / the source's (hip -> knee -> ankle, both
+// sides averaged; target units per metre, so the units follow), the constant c stands the feet on the floor
+// (the lowest mapped ankle or toe over the clip is at s times the source's lowest, above source_ground, above
+// target_ground), and d(t), along the ground, keeps planted feet planted (RetargetOptions::plant_feet: in the
+// source's contact frames the target's foot steps as the source's, scaled; d = 0 on the source's own rig). It is written into the root's position channels, or the pelvis's own
 // when the root above it is an unmapped helper (Bandai's joint_Root), through the fixed rest transforms of
 // the joints between.
 //
@@ -414,6 +415,41 @@ inline double guess_metres_per_unit(const Bvh& bvh, const RigMap& map) {
   return best;
 }
 
+// The importer's JointMap (fcm/motion/bvh_map.hpp) for a rig mapped by a RigMap, so that any rig's clips read
+// into SMPL-22 (CLI: --skeleton auto): mapped joints one to one; a missing spine2, neck or collar is the
+// midpoint of the joints either side of it (spine1-spine3, spine3-head, spine3-shoulder), as the presets
+// make Bandai's spine2 and CMU's collars. FormatError naming `source` and the joint when a joint that has no
+// such stand-in (a limb joint, the toes, the head) is missing.
+inline JointMap import_map_from_rig(const Bvh& bvh, const RigMap& m, double metres_per_unit, const std::string& source = "<rig>") {
+  if (!(metres_per_unit > 0)) throw ConfigError("import_map_from_rig: metres_per_unit must be positive");
+  auto name = [&](int smpl) { return bvh.joints[static_cast<size_t>(m.joint[static_cast<size_t>(smpl)])].name; };
+  auto has = [&](int smpl) { return m.joint[static_cast<size_t>(smpl)] >= 0; };
+  JointNaming n;
+  n.name = "auto (" + m.how + ")";
+  const std::array<std::array<int, 3>, 5> stand_ins = {{{6, 3, 9}, {12, 9, 15}, {13, 9, 16}, {14, 9, 17}, {3, 0, 9}}};
+  for (int j = 0; j < kNumJoints; ++j) {
+    if (has(j)) {
+      n.sources[static_cast<size_t>(j)] = {JointTerm{name(j), 1.0}};
+      continue;
+    }
+    bool made = false;
+    for (const auto& [joint, a, b] : stand_ins)
+      if (joint == j && has(a) && has(b)) {
+        n.sources[static_cast<size_t>(j)] = {JointTerm{name(a), 0.5}, JointTerm{name(b), 0.5}};
+        made = true;
+      }
+    if (!made)
+      throw FormatError("BVH '" + source + "': no joint found for " + kJointNames[static_cast<size_t>(j)] + " (map " + m.how +
+                        "), which reading the clip as SMPL-22 needs: give a JSON map");
+  }
+  JointMap jm;
+  jm.name = "auto";
+  jm.namings.push_back(std::move(n));
+  jm.unit_scale = metres_per_unit;
+  jm.fps_snap_tolerance = 0.01;
+  return jm;
+}
+
 struct RetargetOptions {
   double source_fps = kFps;                            // rate of the input joints
   double fps = 0;                                      // output rate; <= 0: the template's own
@@ -429,6 +465,14 @@ struct RetargetOptions {
   // farthest from gimbal lock at every heading (the heading is then one channel, continuous through any
   // number of turns). Reported in RetargetResult::reordered.
   bool keep_channel_orders = false;
+  // Planted feet stay planted: in the frames where a source toe is on the floor (within contact_height of its
+  // lowest) and slow (below contact_speed, m/s), the pelvis moves along the ground so that the target's foot
+  // slides no more than the source's (scaled). The legs' proportions differ between rigs, so the scaled
+  // pelvis path alone lets planted feet drift (about twice the source's speed onto the CMU rigs). The path
+  // then follows the target's own stride instead of exactly s times the source's.
+  bool plant_feet = true;
+  double contact_height = 0.05;  // metres, source
+  double contact_speed = 0.25;   // metres per second, source
 };
 
 struct RetargetResult {
@@ -644,11 +688,15 @@ inline RetargetResult retarget(const Matrix<double>& joints, const Bvh& target, 
   std::vector<Eigen::Vector3d> pos(nj);
   Matrix<double> rot_local(nf, 9 * static_cast<Index>(nj));
   Matrix<double> trans_local(nf, 3 * static_cast<Index>(nj));
+  // The feet the planted-feet correction follows: the target's mapped toes, else its ankles.
+  std::array<int, 2> foot{map.joint[10] >= 0 ? map.joint[10] : map.joint[7], map.joint[11] >= 0 ? map.joint[11] : map.joint[8]};
+  std::vector<Eigen::Vector3d> shift(static_cast<size_t>(nf), Eigen::Vector3d::Zero());  // added to the pelvis
+  Matrix<double> foot_at(nf, 6);  // the two feet's world positions per frame
   auto solve = [&](double c, double* lowest_foot) {
     double lowest = std::numeric_limits<double>::infinity();
     for (Index f = 0; f < nf; ++f) {
       auto sp = [&](int j) { return Eigen::Vector3d(src.block<1, 3>(f, 3 * j).transpose()); };
-      const Eigen::Vector3d q = res.scale * (opt.axes * sp(0)) + c * up;
+      const Eigen::Vector3d q = res.scale * (opt.axes * sp(0)) + c * up + shift[static_cast<size_t>(f)];
       for (size_t t = 0; t < nj; ++t) {
         const int par = target.joints[t].parent;
         const Eigen::Matrix3d gp = par < 0 ? Eigen::Matrix3d::Identity() : g[static_cast<size_t>(par)];
@@ -686,6 +734,8 @@ inline RetargetResult retarget(const Matrix<double>& joints, const Bvh& target, 
         for (int k = 0; k < 9; ++k) rot_local(f, 9 * static_cast<Index>(t) + k) = r(k % 3, k / 3);
         trans_local.block<1, 3>(f, 3 * static_cast<Index>(t)) = tl.transpose();
         if (smpl_of[t] == 7 || smpl_of[t] == 8 || smpl_of[t] == 10 || smpl_of[t] == 11) lowest = std::min(lowest, pos[t].dot(up));
+        for (int k = 0; k < 2; ++k)
+          if (static_cast<int>(t) == foot[static_cast<size_t>(k)]) foot_at.block<1, 3>(f, 3 * k) = pos[t].transpose();
       }
     }
     if (lowest_foot) *lowest_foot = lowest;
@@ -698,6 +748,35 @@ inline RetargetResult retarget(const Matrix<double>& joints, const Bvh& target, 
       if (map.joint[static_cast<size_t>(j)] >= 0) src_lowest = std::min(src_lowest, src(f, 3 * j + 1));
   const double c = res.scale * (src_lowest - opt.source_ground) + opt.target_ground - achieved;
   solve(c, nullptr);
+  if (opt.plant_feet && nf > 1) {
+    // Where the source's toe is planted (low and slow), the target's foot should move only as the source's
+    // does: the pelvis is shifted along the ground by what the planted foot (both: their mean) would slide
+    // beyond that.
+    double low = std::numeric_limits<double>::infinity();
+    for (Index f = 0; f < nf; ++f)
+      for (int j : {10, 11}) low = std::min(low, src(f, 3 * j + 1));
+    const Eigen::Matrix3d flat = Eigen::Matrix3d::Identity() - up * up.transpose();
+    Eigen::Vector3d total = Eigen::Vector3d::Zero();
+    for (Index f = 1; f < nf; ++f) {
+      Eigen::Vector3d slide = Eigen::Vector3d::Zero();
+      int planted = 0;
+      for (int k = 0; k < 2; ++k) {
+        const int j = 10 + k;
+        const double step = std::hypot(src(f, 3 * j) - src(f - 1, 3 * j), src(f, 3 * j + 2) - src(f - 1, 3 * j + 2));
+        const bool contact = src(f, 3 * j + 1) < low + opt.contact_height && src(f - 1, 3 * j + 1) < low + opt.contact_height &&
+                             step * res.fps < opt.contact_speed;
+        if (!contact) continue;
+        // The target foot's step beyond the source's own (scaled): a same-rig retarget corrects nothing.
+        const int sj = map.joint[static_cast<size_t>(10 + k)] >= 0 ? 10 + k : 7 + k;
+        const Eigen::Vector3d src_step = res.scale * (opt.axes * (src.block<1, 3>(f, 3 * sj) - src.block<1, 3>(f - 1, 3 * sj)).transpose());
+        slide += flat * ((foot_at.block<1, 3>(f, 3 * k) - foot_at.block<1, 3>(f - 1, 3 * k)).transpose() - src_step);
+        ++planted;
+      }
+      if (planted) total -= slide / planted;
+      shift[static_cast<size_t>(f)] = total;
+    }
+    solve(c, nullptr);
+  }
 
   // Channels.
   res.bvh.frame_time = 1.0 / res.fps;
