@@ -1372,3 +1372,30 @@ TEST_CASE("Blender's glTF importer places every joint within 1 mm of our FK (SKI
     CHECK(worst < 1e-3);
   }
 }
+
+TEST_CASE("A Z-up rig (--up z) gets the Y-up rig's motion turned into its axes, and the same glTF", "[bvh][retarget][gltf]") {
+  const Matrix<double> j = golden_joints("dataset-1_walk-back_normal_001");
+  const Bvh yup = smpl22_to_bvh(j);
+  Eigen::Matrix3d a;  // ours (Y up, +Z forward) -> Z up, -Y forward
+  a << 1, 0, 0, 0, 0, -1, 0, 1, 0;
+  Bvh zup = yup;
+  for (BvhJoint& b : zup.joints) {
+    b.offset = a * b.offset;
+    if (b.end_site) b.end_site = a * *b.end_site;
+  }
+  RetargetOptions y, z;
+  y.reference_frame = z.reference_frame = -1;  // the rest poses, one the other turned
+  z.axes = a;
+  const RigMap map = auto_rig_map(yup);
+  const RetargetResult ry = retarget(j, yup, map, y), rz = retarget(j, zup, map, z);
+  const Matrix<double> py = forward_kinematics(ry.bvh), pz = forward_kinematics(rz.bvh);
+  double gap = 0;
+  for (Index f = 0; f < py.rows(); ++f)
+    for (int k = 0; k < kNumJoints; ++k) gap = std::max(gap, (at(pz, f, k) - a * at(py, f, k)).norm());
+  CHECK(gap < 1e-9);
+  GltfOptions gy, gz;
+  gz.axes = a.transpose();
+  const Matrix<double> ky = gltf_joint_positions(read_glb(format_glb(ry.bvh, gy)), yup.joints.size());
+  const Matrix<double> kz = gltf_joint_positions(read_glb(format_glb(rz.bvh, gz)), zup.joints.size());
+  CHECK((ky - kz).cwiseAbs().maxCoeff() < 1e-5);
+}

@@ -25,6 +25,7 @@
 #include "fcm/motion/bvh_export.hpp"
 #include "fcm/motion/bvh_map.hpp"
 #include "fcm/motion/features.hpp"
+#include "fcm/motion/gltf_export.hpp"
 #include "fcm/motion/retarget.hpp"
 #include "fcm/motion/skeleton.hpp"
 #include "fcm/viz/html_viewer.hpp"
@@ -209,6 +210,13 @@ std::string bvh_text(const Matrix<double>& joints) {
   motion::ExportOptions opt;
   opt.fps = kRate;
   return motion::format_smpl22_bvh(joints, opt);
+}
+
+std::string gltf_text(const std::string& out, const Matrix<double>& joints) {
+  motion::ExportOptions opt;
+  opt.fps = kRate;
+  const motion::Bvh bvh = motion::smpl22_to_bvh(joints, opt);
+  return lower_extension(out) == ".glb" ? motion::format_glb(bvh) : motion::format_gltf(bvh);
 }
 
 std::string viewer_html(const Matrix<double>& joints, const std::string& caption, const std::string& title) {

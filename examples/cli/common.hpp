@@ -111,6 +111,7 @@ void require_finite(const Matrix<double>& m, const std::string& what);  // Shape
 void save_joints_npy(const fs::path& file, const Matrix<double>& joints);
 void save_features_npy(const fs::path& file, const Matrix<double>& features);
 std::string bvh_text(const Matrix<double>& joints);
+std::string gltf_text(const std::string& out, const Matrix<double>& joints);  // .gltf or .glb (by OUT) of bvh_text's skeleton
 std::string viewer_html(const Matrix<double>& joints, const std::string& caption, const std::string& title);
 
 // The same, checked finite and written atomically to OUT with errors naming OUT.

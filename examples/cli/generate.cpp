@@ -40,7 +40,6 @@
 #include "rig.hpp"
 
 #include "fcm/io/atomic_file.hpp"
-#include "fcm/motion/bvh_export.hpp"
 #include "fcm/model.hpp"
 #include "fcm/motion/skeleton.hpp"
 #include "fcm/text/vocabulary.hpp"
@@ -411,10 +410,7 @@ void run_generate(const GenerateArgs& a) {
         const std::string text = bvh_text(g.joints);
         staged.add(file, [&](const fs::path& p) { fcm::write_file_atomically(p, text); });
       } else if (ext == ".gltf" || ext == ".glb") {
-        fcm::motion::ExportOptions eo;
-        eo.fps = fcm::motion::kFps;
-        const std::string bytes =
-            animated_output(file, fcm::motion::smpl22_to_bvh(g.joints, eo), 1.0, Eigen::Matrix3d::Identity(), g.caption);
+        const std::string bytes = gltf_text(file, g.joints);
         staged.add(file, [bytes](const fs::path& p) { fcm::write_file_atomically(p, bytes); });
       } else {
         const std::string html = viewer_html(g.joints, g.caption, "flowcomotion: " + g.caption);

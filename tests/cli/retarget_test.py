@@ -9,7 +9,7 @@
   - a rig whose feet have unknown names is refused naming the missing joint; a JSON --map that names the
     ankles fixes it; a malformed map names the file and the field;
   - generate --target writes the CMU rig's hierarchy in .bvh, and .glb that the Khronos validator passes
-    (when installed); view --rig draws several rigs side by side;
+    (when installed), as it does convert --to gltf's and generate's own; view --rig draws several rigs side by side;
   - usage errors exit 2, bad data 1, with one line and no output left behind.
 Run by ctest:
     /usr/bin/python3 tests/cli/retarget_test.py --binary build/examples/flowcomotion --data-dir ../shared/data
@@ -143,13 +143,16 @@ with tempfile.TemporaryDirectory() as tmp:
     # generate --target, glTF, the viewer of several rigs.
     run("generate", "--quiet", "--text", "a person walks forward", "--seconds", "3", "--target", CMU_RIG,
         "--out", t("gen.bvh"), "--out", t("gen.glb"), "--out", t("gen.npy"))
+    run("convert", "--to", "gltf", "--skeleton", "auto", t("walk_mixamo.bvh"), t("walk.gltf"))
+    run("generate", "--quiet", "--text", "a person bows", "--seconds", "3", "--out", t("bow.glb"))
     check(hierarchy(t("gen.bvh")) == hierarchy(CMU_RIG), "generate --target writes the CMU rig's hierarchy")
     check(np.load(t("gen.npy")).shape == (60, 22, 3), "generate --target keeps .npy outputs as SMPL-22 joints")
     if subprocess.run(["node", "--version"], capture_output=True).returncode == 0 and \
             os.path.isdir(os.path.join(os.path.dirname(VALIDATOR), "node_modules", "gltf-validator")):
-        v = subprocess.run(["node", VALIDATOR, t("gen.glb")], capture_output=True, text=True)
+        v = subprocess.run(["node", VALIDATOR, t("gen.glb"), t("walk.gltf"), t("bow.glb")], capture_output=True, text=True)
         print(v.stdout.strip())
-        check(v.returncode == 0 and ": 0 errors, 0 warnings" in v.stdout, "the validator passes generate's .glb:\n" + v.stdout + v.stderr)
+        check(v.returncode == 0 and v.stdout.count(": 0 errors, 0 warnings") == 3,
+              "the validator passes generate's and convert's glTF:\n" + v.stdout + v.stderr)
     else:
         print("SKIPPED the glTF validator: not installed (scripts/setup.sh)")
     run("view", "--rig", t("self.bvh"), t("cmu.bvh"), "--output", t("two.html"))
