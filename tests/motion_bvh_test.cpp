@@ -647,18 +647,25 @@ Matrix<double> circle_walk(Index frames) {
 struct BlenderGap {
   double worst = 0, extent = 0;
 };
-std::vector<BlenderGap> blender_vs_our_fk(const fs::path& dir, const std::vector<std::pair<std::string, fs::path>>& inputs) {
-  const fs::path script = fs::path(FCM_TEST_FIXTURES_DIR).parent_path().parent_path() / "blender" / "import_bvh.py";
-  REQUIRE(fs::exists(script));
-  std::string cmd = "blender -b --factory-startup --python-exit-code 1 --python '" + script.string() + "' --";
-  for (size_t k = 0; k < inputs.size(); ++k)
-    cmd += " '" + inputs[k].second.string() + "' '" + (dir / ("blender" + std::to_string(k) + ".npy")).string() + "'";
-  cmd += " > '" + (dir / "blender.log").string() + "' 2>&1";
+// Runs tests/blender/SCRIPT in a background Blender with ARGS (already quoted); its output goes to dir/blender.log
+// and is shown if it fails.
+void run_blender(const std::string& script, const std::string& args, const fs::path& dir) {
+  const fs::path file = fs::path(FCM_TEST_FIXTURES_DIR).parent_path().parent_path() / "blender" / script;
+  REQUIRE(fs::exists(file));
+  const std::string cmd = "blender -b --factory-startup --python-exit-code 1 --python '" + file.string() + "' --" + args +
+                          " > '" + (dir / "blender.log").string() + "' 2>&1";
   const int rc = std::system(cmd.c_str());
   std::ifstream logf(dir / "blender.log");
   const std::string log((std::istreambuf_iterator<char>(logf)), std::istreambuf_iterator<char>());
   INFO("blender output:\n" << log);
   REQUIRE(rc == 0);
+}
+
+std::vector<BlenderGap> blender_vs_our_fk(const fs::path& dir, const std::vector<std::pair<std::string, fs::path>>& inputs) {
+  std::string args;
+  for (size_t k = 0; k < inputs.size(); ++k)
+    args += " '" + inputs[k].second.string() + "' '" + (dir / ("blender" + std::to_string(k) + ".npy")).string() + "'";
+  run_blender("import_bvh.py", args, dir);
   std::vector<BlenderGap> gaps;
   for (size_t k = 0; k < inputs.size(); ++k) {
     INFO(inputs[k].first);
@@ -1333,21 +1340,16 @@ TEST_CASE("Blender's glTF importer places every joint within 1 mm of our FK (SKI
   }
   TempDir dir;
   const auto cases = gltf_cases();
-  std::string cmd = "blender -b --factory-startup --python-exit-code 1 --python '" + tests_dir() + "/blender/import_gltf.py' --";
+  std::string args;
   for (size_t k = 0; k < cases.size(); ++k) {
     const auto& [what, bvh, unit] = cases[k];
     GltfOptions opt;
     opt.unit = unit;
     const fs::path file = dir / (what + (k % 2 ? ".gltf" : ".glb"));
     write_gltf(file, bvh, opt);
-    cmd += " '" + file.string() + "' " + std::to_string(1.0 / bvh.frame_time) + " '" + (dir / (what + ".npy")).string() + "'";
+    args += " '" + file.string() + "' " + std::to_string(1.0 / bvh.frame_time) + " '" + (dir / (what + ".npy")).string() + "'";
   }
-  cmd += " > '" + (dir / "blender.log").string() + "' 2>&1";
-  const int rc = std::system(cmd.c_str());
-  std::ifstream logf(dir / "blender.log");
-  const std::string log((std::istreambuf_iterator<char>(logf)), std::istreambuf_iterator<char>());
-  INFO("blender output:\n" << log);
-  REQUIRE(rc == 0);
+  run_blender("import_gltf.py", args, dir.path);
   for (const auto& [what, bvh, unit] : cases) {
     INFO(what);
     const fs::path out = dir / (what + ".npy");
@@ -1371,6 +1373,29 @@ TEST_CASE("Blender's glTF importer places every joint within 1 mm of our FK (SKI
     report("blender glTF import of " + what + ": max |blender - ours| = " + fmt(worst) + " m over " + std::to_string(bvh.frames()) + " frames");
     CHECK(worst < 1e-3);
   }
+}
+
+TEST_CASE("A mapped joint with fewer than three rotation channels is kept at rest and reported", "[bvh][retarget]") {
+  const Matrix<double> j = golden_joints("dataset-1_walk-back_normal_001");
+  Bvh rig = smpl22_to_bvh(j);
+  BvhJoint& elbow = rig.joints[static_cast<size_t>(rig.find("left_elbow"))];
+  elbow.channels = {BvhChannel::Zrotation};  // a hinge-only elbow
+  rig.assign_channel_columns();
+  rig.motion = Matrix<double>::Zero(rig.frames(), rig.channel_count());
+  const RetargetResult r = retarget(j, rig, auto_rig_map(rig));
+  CHECK(r.fixed == std::vector<std::string>{"left_elbow"});
+  CHECK(r.unmapped.empty());
+  const Index col = rig.joints[static_cast<size_t>(rig.find("left_elbow"))].first_channel;
+  CHECK(r.bvh.motion.col(col).cwiseAbs().maxCoeff() == 0.0);
+  // Every other joint is still solved: the right arm's bones point as the source's.
+  const Matrix<double> fk = forward_kinematics(r.bvh);
+  const int re = r.bvh.find("right_elbow"), rw = r.bvh.find("right_wrist");
+  double worst = 0;
+  for (Index f = 0; f < fk.rows(); ++f) {
+    const Eigen::Vector3d u = at(fk, f, rw) - at(fk, f, re), v = at(j, f, 21) - at(j, f, 19);
+    worst = std::max(worst, std::acos(std::clamp(u.normalized().dot(v.normalized()), -1.0, 1.0)));
+  }
+  CHECK(worst < 1e-6);
 }
 
 TEST_CASE("A Z-up rig (--up z) gets the Y-up rig's motion turned into its axes, and the same glTF", "[bvh][retarget][gltf]") {

@@ -7,11 +7,14 @@ Each IN is imported into a fresh empty scene (one Blender start for several file
 frame 1 + f), in the BVH's own axes and units (the import uses an identity axis conversion and scale 1). OUT.npy.names.txt: the bone names, one per line, in the array's order.
 tests/motion_bvh_test.cpp compares this with fcm's forward kinematics of the same file.
 
-Written without numpy (Blender's Python may not see it): the .npy header is built by hand.
+The .npy is written by tests/blender/pose_dump.py (without numpy).
 """
 import builtins
-import struct
+import os
 import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import pose_dump  # noqa: E402
 
 # Debian's Blender 3.4 BVH importer opens the file with mode 'rU', which Python 3.11 rejects ("invalid
 # mode"). Drop the 'U' (universal newlines are the default in Python 3); the importer looks open() up
@@ -65,33 +68,11 @@ def import_bvh(path):
     return arms[0]
 
 
-def save_npy(path, values, shape):
-    header = "{'descr': '<f8', 'fortran_order': False, 'shape': (%s), }" % "".join("%d, " % d for d in shape)
-    pad = 64 - (10 + len(header) + 1) % 64
-    header = header + " " * pad + "\n"
-    with _builtin_open(path, "wb") as f:
-        f.write(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header.encode("latin1"))
-        f.write(struct.pack("<%dd" % len(values), *values))
-
-
 def convert(src, out):
     bpy.ops.wm.read_factory_settings(use_empty=True)
     frames = count_frames(src)
     arm = import_bvh(src)
-    names = [b.name for b in arm.pose.bones]
-    scene = bpy.context.scene
-    values = []
-    for f in range(frames):
-        scene.frame_set(1 + f)
-        depsgraph = bpy.context.evaluated_depsgraph_get()
-        ev = arm.evaluated_get(depsgraph)
-        world = ev.matrix_world
-        for name in names:
-            p = world @ ev.pose.bones[name].head
-            values.extend((p.x, p.y, p.z))
-    save_npy(out, values, (frames, len(names), 3))
-    with _builtin_open(out + ".names.txt", "w") as f:
-        f.write("\n".join(names) + "\n")
+    names = pose_dump.dump_bone_heads(bpy, arm, 1, frames, out, opener=_builtin_open)
     print("import_bvh.py: wrote %d frames x %d bones to %s" % (frames, len(names), out))
 
 
@@ -100,11 +81,4 @@ def main():
         convert(src, out)
 
 
-try:
-    main()
-except SystemExit:
-    raise
-except Exception as e:  # make Blender exit non-zero instead of continuing after a Python error
-    import traceback
-    traceback.print_exc()
-    sys.exit("import_bvh.py failed: %s" % e)
+pose_dump.run(main, "import_bvh.py")

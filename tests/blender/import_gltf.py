@@ -8,8 +8,11 @@ bone's head (= the glTF joint node) at each key, converted back from Blender's Z
 ((x, y, z)_glTF = (x, z, -y)_Blender), in metres. OUT.npy.names.txt: the bone names, one per line.
 tests/motion_bvh_test.cpp compares this with fcm's forward kinematics of the motion that was exported.
 """
-import struct
+import os
 import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import pose_dump  # noqa: E402
 
 # Debian's Blender 3.4 glTF importer uses numpy's `np.bool`, an alias NumPy 1.24 (Debian 12's) removed
 # ("module 'numpy' has no attribute 'bool'"). Restore the alias (it was the builtin bool) before the
@@ -29,15 +32,6 @@ def parse_args():
     return [(argv[k], float(argv[k + 1]), argv[k + 2]) for k in range(0, len(argv), 3)]
 
 
-def save_npy(path, values, shape):
-    header = "{'descr': '<f8', 'fortran_order': False, 'shape': (%s), }" % "".join("%d, " % d for d in shape)
-    pad = 64 - (10 + len(header) + 1) % 64
-    header = header + " " * pad + "\n"
-    with open(path, "wb") as f:
-        f.write(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header.encode("latin1"))
-        f.write(struct.pack("<%dd" % len(values), *values))
-
-
 def convert(src, fps, out):
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
@@ -52,32 +46,12 @@ def convert(src, fps, out):
         raise SystemExit("the armature imported from %s has no animation" % src)
     first, last = arm.animation_data.action.frame_range
     frames = int(round(last - first)) + 1
-    names = [b.name for b in arm.pose.bones]
-    values = []
-    for f in range(frames):
-        scene.frame_set(int(round(first)) + f)
-        depsgraph = bpy.context.evaluated_depsgraph_get()
-        ev = arm.evaluated_get(depsgraph)
-        world = ev.matrix_world
-        for name in names:
-            p = world @ ev.pose.bones[name].head
-            values.extend((p.x, p.z, -p.y))
-    save_npy(out, values, (frames, len(names), 3))
-    with open(out + ".names.txt", "w") as f:
-        f.write("\n".join(names) + "\n")
+    names = pose_dump.dump_bone_heads(bpy, arm, int(round(first)), frames, out, to_axes=lambda p: (p.x, p.z, -p.y))
     print("import_gltf.py: %s: frames %g..%g, wrote %d frames x %d bones to %s" % (src, first, last, frames, len(names), out))
-
 
 def main():
     for src, fps, out in parse_args():
         convert(src, fps, out)
 
 
-try:
-    main()
-except SystemExit:
-    raise
-except Exception as e:  # make Blender exit non-zero instead of continuing after a Python error
-    import traceback
-    traceback.print_exc()
-    sys.exit("import_gltf.py failed: %s" % e)
+pose_dump.run(main, "import_gltf.py")

@@ -221,6 +221,13 @@ inline int first_apart_child(const Bvh& bvh, const std::vector<Eigen::Vector3d>&
 
 }  // namespace retarget_detail
 
+// Maps SMPL joint `smpl` to target joint `target`, which then stands for no other SMPL joint.
+inline void assign_rig_joint(RigMap& m, int smpl, int target) {
+  for (int& x : m.joint)
+    if (x == target) x = -1;
+  m.joint[static_cast<size_t>(smpl)] = target;
+}
+
 // The joint names of the rig map, for messages ("left_knee = LowerLeg_L").
 inline std::string describe_rig_map(const Bvh& bvh, const RigMap& m) {
   std::string s;
@@ -380,14 +387,9 @@ inline RigMap auto_rig_map(const Bvh& bvh, std::array<int, kNumJoints> given = [
   // On a rig without clavicles the upper arm's bone parent may be the chest itself: not an upper arm then.
   for (int k : {16, 17})
     if (m.joint[static_cast<size_t>(k)] >= 0 && m.joint[static_cast<size_t>(k)] == m.joint[9]) m.joint[static_cast<size_t>(k)] = -1;
-  // What was given wins, and a joint given for one SMPL joint stands for no other.
-  for (int j = 0; j < kNumJoints; ++j) {
-    const int t = given[static_cast<size_t>(j)];
-    if (t < 0) continue;
-    for (int& x : m.joint)
-      if (x == t) x = -1;
-    m.joint[static_cast<size_t>(j)] = t;
-  }
+  // What was given wins.
+  for (int j = 0; j < kNumJoints; ++j)
+    if (given[static_cast<size_t>(j)] >= 0) assign_rig_joint(m, j, given[static_cast<size_t>(j)]);
   return m;
 }
 

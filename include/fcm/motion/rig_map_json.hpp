@@ -81,13 +81,8 @@ inline RigMap rig_map_from_json(const Bvh& rig, const nlohmann::json& json, cons
     m = auto_rig_map(rig, given);
   } else {
     if (base != "none") m = rig_map_preset(rig, base, rig_source);
-    for (int j = 0; j < kNumJoints; ++j) {
-      const int t = given[static_cast<size_t>(j)];
-      if (t < 0) continue;
-      for (int& x : m.joint)
-        if (x == t) x = -1;
-      m.joint[static_cast<size_t>(j)] = t;
-    }
+    for (int j = 0; j < kNumJoints; ++j)
+      if (given[static_cast<size_t>(j)] >= 0) assign_rig_joint(m, j, given[static_cast<size_t>(j)]);
   }
   for (int t : unmapped)
     for (int& x : m.joint)
