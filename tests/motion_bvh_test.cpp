@@ -1294,6 +1294,10 @@ TEST_CASE("glTF export: the file's own nodes, skin and animation put every joint
     bin.erase("buffers");
     CHECK(text == bin);
   }
+  // A Latin-1 joint name (not UTF-8) is replaced, not fatal.
+  Bvh latin = std::get<1>(gltf_cases()[0]);
+  latin.joints[3].name = "h\xe9ros";
+  CHECK(read_glb(format_glb(latin)).json["nodes"][3]["name"] == "h\xef\xbf\xbdros");
   // Errors, and nothing half-written.
   const Bvh ours = std::get<1>(gltf_cases()[0]);
   CHECK_THROWS_WITH(write_gltf(dir / "x.fbx", ours), Contains("expected a .gltf or .glb file name"));

@@ -110,6 +110,10 @@ inline std::string base64(std::string_view in) {
   return out;
 }
 
+// JSON text; joint names that are not valid UTF-8 (BVH files from older tools are often Latin-1) get U+FFFD
+// instead of stopping the export (glTF requires UTF-8).
+inline std::string json_text(const nlohmann::json& j) { return j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace); }
+
 struct Document {
   nlohmann::json json;
   std::string bin;
@@ -273,14 +277,14 @@ inline Document build(const Bvh& bvh, const GltfOptions& opt) {
 inline std::string format_gltf(const Bvh& bvh, const GltfOptions& opt = {}) {
   gltf_detail::Document d = gltf_detail::build(bvh, opt);
   d.json["buffers"] = {{{"byteLength", d.bin.size()}, {"uri", "data:application/octet-stream;base64," + gltf_detail::base64(d.bin)}}};
-  return d.json.dump() + "\n";
+  return gltf_detail::json_text(d.json) + "\n";
 }
 
 // .glb bytes: the binary container (JSON chunk, BIN chunk).
 inline std::string format_glb(const Bvh& bvh, const GltfOptions& opt = {}) {
   gltf_detail::Document d = gltf_detail::build(bvh, opt);
   d.json["buffers"] = {{{"byteLength", d.bin.size()}}};
-  std::string json = d.json.dump();
+  std::string json = gltf_detail::json_text(d.json);
   while (json.size() % 4) json.push_back(' ');
   auto u32 = [](std::string& s, std::uint32_t v) {
     for (int k = 0; k < 4; ++k) s.push_back(static_cast<char>((v >> (8 * k)) & 0xff));
