@@ -30,8 +30,6 @@ void add_rig_options(CLI::App& cmd, RigArgs& a, bool target_required) {
                "keep the rig's rotation channel orders even where the pelvis's would pass through gimbal lock when turning");
 }
 
-namespace {
-
 double parse_units(const std::string& u) {
   if (u == "m") return 1.0;
   if (u == "cm") return 0.01;
@@ -44,7 +42,20 @@ double parse_units(const std::string& u) {
   return v;
 }
 
-}  // namespace
+Eigen::Matrix3d rig_axes(const std::string& up) {
+  Eigen::Matrix3d a = Eigen::Matrix3d::Identity();
+  if (up == "z") a << 1, 0, 0, 0, 0, -1, 0, 1, 0;  // +Z up, -Y forward
+  return a;
+}
+
+Matrix<double> positions_in_metres(const motion::Bvh& animated, double unit, const Eigen::Matrix3d& to_ours) {
+  const Matrix<double> fk = motion::forward_kinematics(animated);
+  Matrix<double> joints(fk.rows(), fk.cols());
+  for (Index f = 0; f < fk.rows(); ++f)
+    for (Index j = 0; j < fk.cols() / 3; ++j)
+      joints.block<1, 3>(f, 3 * j) = (unit * (to_ours * fk.block<1, 3>(f, 3 * j).transpose())).transpose();
+  return joints;
+}
 
 Rig load_rig(const RigArgs& a) {
   if (!a.target) throw UsageError("--map, --preset, --units, --up and --keep-channel-orders apply with --target RIG.bvh only");
@@ -70,7 +81,7 @@ Rig load_rig(const RigArgs& a) {
     // A bad map is bad input (exit 1), not bad usage: it names the rig and the joint.
     throw fcm::FormatError(e.what());
   }
-  if (a.up == "z") rig.options.axes << 1, 0, 0, 0, 0, -1, 0, 1, 0;
+  rig.options.axes = rig_axes(a.up);
   rig.options.keep_channel_orders = a.keep_channel_orders;
   rig.unit = a.units ? parse_units(*a.units) : motion::guess_metres_per_unit(rig.bvh, rig.map);
   return rig;
@@ -104,11 +115,7 @@ std::string animated_output(const std::string& out, const motion::Bvh& animated,
     return ext == ".glb" ? motion::format_glb(animated, opt) : motion::format_gltf(animated, opt);
   }
   if (ext != ".html") throw UsageError(out + ": expected a .bvh, .gltf, .glb or .html file");
-  const Matrix<double> fk = motion::forward_kinematics(animated);
-  Matrix<double> joints(fk.rows(), fk.cols());
-  for (Index f = 0; f < fk.rows(); ++f)
-    for (Index j = 0; j < fk.cols() / 3; ++j)
-      joints.block<1, 3>(f, 3 * j) = (unit * (to_ours * fk.block<1, 3>(f, 3 * j).transpose())).transpose();
+  const Matrix<double> joints = positions_in_metres(animated, unit, to_ours);
   std::vector<int> parents;
   std::vector<std::string> names;
   for (const auto& j : animated.joints) {

@@ -36,6 +36,12 @@ struct Rig {
 // The rig of --target with its map, checked (errors name the file and the joint).
 Rig load_rig(const RigArgs& a);
 
+double parse_units(const std::string& units);      // --units: m, cm, mm, in or metres per unit (UsageError)
+Eigen::Matrix3d rig_axes(const std::string& up);   // --up y|z: our axes (Y up) -> the rig's
+
+// Forward kinematics of `animated` in metres and our axes ([T, 3J]), for the viewer.
+Matrix<double> positions_in_metres(const fcm::motion::Bvh& animated, double unit, const Eigen::Matrix3d& to_ours);
+
 // joints [T, 66] at source_fps onto the rig, at out_fps (<= 0: the rig's own rate).
 fcm::motion::RetargetResult retarget_onto(const Rig& rig, const Matrix<double>& joints, double source_fps, double out_fps);
 

@@ -49,11 +49,7 @@ Figure read_figure(const ViewArgs& a, const std::string& in) {
     if (a.fps) b.frame_time = 1.0 / *a.fps;
     double unit = 1;
     if (a.units) {
-      RigArgs r;
-      r.target = in;
-      r.units = a.units;
-      r.preset = "auto";
-      unit = load_rig(r).unit;
+      unit = parse_units(*a.units);
     } else {
       const motion::RigMap m = motion::auto_rig_map(b);
       try {
@@ -63,13 +59,7 @@ Figure read_figure(const ViewArgs& a, const std::string& in) {
       }
       unit = motion::guess_metres_per_unit(b, m);
     }
-    Eigen::Matrix3d to_ours = Eigen::Matrix3d::Identity();
-    if (a.up == "z") to_ours << 1, 0, 0, 0, 0, 1, 0, -1, 0;
-    const Matrix<double> fk = motion::forward_kinematics(b);
-    f.joints.resize(fk.rows(), fk.cols());
-    for (Index t = 0; t < fk.rows(); ++t)
-      for (Index j = 0; j < fk.cols() / 3; ++j)
-        f.joints.block<1, 3>(t, 3 * j) = (unit * (to_ours * fk.block<1, 3>(t, 3 * j).transpose())).transpose();
+    f.joints = positions_in_metres(b, unit, rig_axes(a.up).transpose());
     f.fps = motion::source_fps(b.frame_time, 0.01);
     for (const auto& j : b.joints) {
       f.parents.push_back(j.parent);

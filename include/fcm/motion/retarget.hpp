@@ -108,11 +108,8 @@ inline bool is_smpl_ancestor(int a, int d) {  // a is a proper ancestor of d in 
 // the file animates the bone.
 inline Eigen::Vector3d rest_translation(const Bvh& bvh, int j, Index frame = 0) {
   const BvhJoint& b = bvh.joints[static_cast<size_t>(j)];
-  Eigen::Vector3d t = b.offset;
-  if (b.parent < 0 || frame < 0 || frame >= bvh.frames()) return t;
-  for (size_t k = 0; k < b.channels.size(); ++k)
-    if (!is_rotation(b.channels[k])) t[channel_axis(b.channels[k])] = bvh.motion(frame, b.first_channel + static_cast<Index>(k));
-  return t;
+  if (b.parent < 0 || frame < 0 || frame >= bvh.frames()) return b.offset;
+  return local_transform(bvh, j, frame).second;  // position channels replace the OFFSET's components
 }
 
 // World positions of the rest pose (identity rotations, rest translations), in BVH units: for what does not
@@ -559,13 +556,7 @@ inline RetargetResult retarget(const Matrix<double>& joints, const Bvh& target, 
   std::vector<Eigen::Matrix3d> r0(nj, Eigen::Matrix3d::Identity());
   for (size_t t = 0; t < nj; ++t) {
     trans[t] = d::rest_translation(target, static_cast<int>(t), ref);
-    if (ref >= 0 && ref < target.frames()) {
-      Eigen::Matrix3d r = Eigen::Matrix3d::Identity();
-      const BvhJoint& b = target.joints[t];
-      for (size_t k = 0; k < b.channels.size(); ++k)
-        if (is_rotation(b.channels[k])) r = r * axis_rotation(channel_axis(b.channels[k]), target.motion(ref, b.first_channel + static_cast<Index>(k)));
-      r0[t] = r;
-    }
+    if (ref >= 0 && ref < target.frames()) r0[t] = local_transform(target, static_cast<int>(t), ref).first;
   }
   // A joint that cannot rotate in general (fewer than three rotation channels) keeps its reference rotation;
   // written back through its own channels that is exact only if the rotation is about them: the zero
@@ -686,7 +677,7 @@ inline RetargetResult retarget(const Matrix<double>& joints, const Bvh& target, 
   }
 
   // Per frame: world rotations and positions; twice, the second with the floor correction c.
-  std::vector<Eigen::Matrix3d> g(nj), local(nj);
+  std::vector<Eigen::Matrix3d> g(nj);
   std::vector<Eigen::Vector3d> pos(nj);
   Matrix<double> rot_local(nf, 9 * static_cast<Index>(nj));
   Matrix<double> trans_local(nf, 3 * static_cast<Index>(nj));
