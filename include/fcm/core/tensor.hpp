@@ -47,10 +47,16 @@ inline void require_shape(std::string_view what, Index rows, Index cols, Index w
 
 // Which rows of a [B*T, D] batch are real: sample b occupies rows b*T .. b*T + lengths[b] - 1; the rest
 // is padding. A Padding with every length equal to T means "no padding".
+//
+// Data-parallel training splits a batch into shards (fcm/train/data_parallel.hpp): a shard's Padding then
+// carries the lengths of the WHOLE batch in `whole`, and every mean a loss takes divides by the whole batch's
+// count (counted_rows, counted_lengths, counted_batch) instead of the shard's. Each shard's loss is then its
+// part of the whole batch's sum, so the shards' gradients add up to the whole batch's gradient.
 struct Padding {
   Index batch = 0;
   Index time = 0;
   std::vector<Index> lengths;
+  std::vector<Index> whole;  // empty: this padding is the whole batch
 
   Padding() = default;
   // B samples of full length T (no padding). A named factory, not a constructor: Padding(3, {3}) must mean
@@ -72,6 +78,16 @@ struct Padding {
     for (Index l : lengths) n += l;
     return n;
   }
+
+  // What means divide by: the whole batch's valid rows, lengths and samples (this padding's own when it
+  // is not a shard).
+  const std::vector<Index>& counted_lengths() const { return whole.empty() ? lengths : whole; }
+  Index counted_rows() const {
+    Index n = 0;
+    for (Index l : counted_lengths()) n += l;
+    return n;
+  }
+  Index counted_batch() const { return static_cast<Index>(counted_lengths().size()); }
   void check_rows(std::string_view what, Index rows_) const {
     if (rows_ != rows())
       throw ShapeError(std::string(what) + ": a batch of " + std::to_string(batch) + " x " + std::to_string(time) +

@@ -489,16 +489,19 @@ class Batcher {
     return batches;
   }
 
-  // Crops, normalises and pads the given samples; per sample the rng draws the crop, then the caption.
+  // Crops, normalises and pads the given samples; per sample j the rng's stream j (Rng::sample) draws the
+  // crop, then the caption.
   Batch make(const std::vector<size_t>& indices, Rng& rng) const {
     if (indices.empty()) throw ConfigError("Batcher::make: no samples");
     Batch out;
     out.indices = indices;
     Index T = 0;
-    for (size_t i : indices) {
+    for (size_t j = 0; j < indices.size(); ++j) {
+      const size_t i = indices[j];
       if (i >= src_.size()) throw std::out_of_range("Batcher::make: index " + std::to_string(i) + " >= " + std::to_string(src_.size()));
-      out.crops.push_back(choose_crop(src_.length(i), cfg_.crop, rng));
-      const auto& cap = src_.pick_caption(i, rng);
+      Rng& stream = rng.sample(static_cast<std::ptrdiff_t>(j));
+      out.crops.push_back(choose_crop(src_.length(i), cfg_.crop, stream));
+      const auto& cap = src_.pick_caption(i, stream);
       out.captions.push_back(cap.text);
       out.tokens.push_back(cap.tokens);
       out.ids.push_back(std::string(src_.id(i)));
@@ -522,10 +525,26 @@ class Batcher {
     return out;
   }
 
-  // Batch k of an epoch with its own seeded stream, so any batch can be rebuilt alone (resume).
-  Batch make(const std::vector<size_t>& indices, std::uint64_t epoch, size_t k) const {
-    Rng rng(seed_of(cfg_.seed, 0x62617463ULL, epoch, k));
+  // Batch k of an epoch, each sample with its own seeded stream, so any batch can be rebuilt alone (resume).
+  // first: the position of indices[0] in batch k when indices is one shard of it (data-parallel training):
+  // a sample is cropped and captioned alike in whichever shard it is.
+  Batch make(const std::vector<size_t>& indices, std::uint64_t epoch, size_t k, size_t first = 0) const {
+    Rng rng = batch_streams(epoch, k, first, indices.size());
     return make(indices, rng);
+  }
+
+  // The crop lengths make(indices, epoch, k, first) gives, without reading any motion.
+  std::vector<Index> crop_lengths(const std::vector<size_t>& indices, std::uint64_t epoch, size_t k,
+                                  size_t first = 0) const {
+    Rng rng = batch_streams(epoch, k, first, indices.size());
+    std::vector<Index> out;
+    out.reserve(indices.size());
+    for (size_t j = 0; j < indices.size(); ++j) {
+      if (indices[j] >= src_.size())
+        throw std::out_of_range("Batcher::crop_lengths: index " + std::to_string(indices[j]) + " >= " + std::to_string(src_.size()));
+      out.push_back(choose_crop(src_.length(indices[j]), cfg_.crop, rng.sample(static_cast<std::ptrdiff_t>(j))).length);
+    }
+    return out;
   }
 
   template <class F>
@@ -535,6 +554,10 @@ class Batcher {
   }
 
  private:
+  Rng batch_streams(std::uint64_t epoch, size_t k, size_t first, size_t count) const {
+    return Rng::with_sample_streams(seed_of(cfg_.seed, 0x62617463ULL, epoch, k), first, count);
+  }
+
   const Source& src_;
   BatchConfig cfg_;
   const motion::Normalizer* norm_;

@@ -317,12 +317,13 @@ void fill_gaussian(Matrix<T>& x, const Padding& pad, Rng& rng) {
   x.setZero();
   for (Index b = 0; b < pad.batch; ++b)
     for (Index r = b * pad.time; r < b * pad.time + pad.length(b); ++r)
-      for (Index d = 0; d < x.cols(); ++d) x(r, d) = static_cast<T>(rng.normal());
+      for (Index d = 0; d < x.cols(); ++d) x(r, d) = static_cast<T>(rng.sample(b).normal());
 }
 
 // Per-sample draws shared by both generators: for each sample, first its time draw (by `draw_t`), then one
 // uniform for condition dropout (drawn even when p_uncond = 0, so p does not shift the other streams).
-// Then the noise of all samples. Fills pair.t, pair.dropped, pair.text, pair.noise.
+// Then the noise of all samples. Fills pair.t, pair.dropped, pair.text, pair.noise. (Sample b's draws are
+// rng.sample(b)'s: with per-sample streams they do not depend on the rest of the batch.)
 template <class T, class DrawT>
 void draw_pair_common(TrainingPair<T>& pair, const Matrix<T>& x1, const Padding& pad, const Matrix<T>& text,
                       const Padding& text_pad, double p_uncond, Rng& rng, DrawT&& draw_t, const std::string& who) {
@@ -334,8 +335,8 @@ void draw_pair_common(TrainingPair<T>& pair, const Matrix<T>& x1, const Padding&
   pair.t.resize(pad.batch, 1);
   pair.dropped.assign(static_cast<size_t>(pad.batch), false);
   for (Index b = 0; b < pad.batch; ++b) {
-    pair.t(b, 0) = static_cast<T>(draw_t(rng));
-    pair.dropped[static_cast<size_t>(b)] = rng.uniform() < p_uncond;
+    pair.t(b, 0) = static_cast<T>(draw_t(rng.sample(b)));
+    pair.dropped[static_cast<size_t>(b)] = rng.sample(b).uniform() < p_uncond;
   }
   pair.text = text;
   for (Index b = 0; b < pad.batch; ++b)

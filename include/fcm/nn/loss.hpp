@@ -44,10 +44,10 @@ void check_same_shape(const std::string& who, const char* a, const Matrix<T>& x,
   if (x.size() == 0) throw ShapeError(who + ": " + a + " is empty, so its mean is undefined");
 }
 
-// The number of elements a masked mean divides by: valid rows x D.
+// The number of elements a masked mean divides by: valid rows x D (of the whole batch when pad is a shard).
 inline double masked_count(const std::string& who, const Padding& pad, Index rows, Index cols) {
   pad.check_rows(who, rows);
-  const Index valid = pad.valid_rows();
+  const Index valid = pad.counted_rows();
   if (valid == 0 || cols == 0) throw ShapeError(who + ": the padding has no valid element, so the mean is undefined");
   return static_cast<double>(valid) * static_cast<double>(cols);
 }
@@ -213,15 +213,16 @@ Matrix<T> log_softmax_rows(Matrix<T> z) {
 //   p_t = softmax((t - c) / tau_t),  log q_s = log_softmax(s / tau_s),
 //   value = mean_n sum_k -p_t log q_s,  grad (w.r.t. s) = (q_s - p_t) / (tau_s N)   (rows of p_t sum to 1).
 // DINO's multi-crop loss is the average of this over the (teacher view, other student view) pairs.
+// counted > 0 divides by that many rows instead of N: the whole batch's, when these rows are one shard of it.
 template <class T>
 Loss<T> dino_loss(const Matrix<T>& teacher, const Matrix<T>& student, const Matrix<T>& center,
-                  const DinoLossConfig& cfg = {}) {
+                  const DinoLossConfig& cfg = {}, Index counted = 0) {
   detail::check_same_shape<T>("dino_loss", "teacher", teacher, "student", student);
   require_shape("dino_loss center", center.rows(), center.cols(), 1, teacher.cols());
   if (!(cfg.teacher_temp > 0.0) || !(cfg.student_temp > 0.0))
     throw ShapeError("dino_loss: temperatures must be positive, got teacher " + std::to_string(cfg.teacher_temp) +
                      " student " + std::to_string(cfg.student_temp));
-  const Index n = teacher.rows();
+  const Index n = counted > 0 ? counted : teacher.rows();
   const Matrix<T> pt =
       detail::log_softmax_rows<T>((teacher.rowwise() - center.row(0)) * static_cast<T>(1.0 / cfg.teacher_temp))
           .array()

@@ -87,7 +87,8 @@ inline Index round_index(double v) { return static_cast<Index>(std::llround(v));
 
 // x [B*T, D] (normalised features, so a zero frame is the dataset's mean pose) with pad -> the
 // global_views + local_views views, globals first (so student view i < global_views is teacher view i).
-// Every random number comes from rng, in a fixed order: for each view, for each sample.
+// Every random number comes from rng, in a fixed order: for each view, for each sample (sample b's from
+// rng.sample(b), so with per-sample streams a sample's views do not depend on the rest of the batch).
 template <class T>
 std::vector<View<T>> make_views(const Matrix<T>& x, const Padding& pad, const ViewConfig& cfg, Rng& rng) {
   detail::check_view_config(cfg);
@@ -110,7 +111,7 @@ std::vector<View<T>> make_views(const Matrix<T>& x, const Padding& pad, const Vi
       v.mask_length.push_back(0);
       if (cfg.global_noise_std > 0.0)
         for (Index r = b * pad.time; r < b * pad.time + pad.length(b); ++r)
-          for (Index c = 0; c < D; ++c) v.x(r, c) += static_cast<T>(rng.normal(0.0, cfg.global_noise_std));
+          for (Index c = 0; c < D; ++c) v.x(r, c) += static_cast<T>(rng.sample(b).normal(0.0, cfg.global_noise_std));
     }
     views.push_back(std::move(v));
   }
@@ -125,20 +126,20 @@ std::vector<View<T>> make_views(const Matrix<T>& x, const Padding& pad, const Vi
       Index crop = 0, start = 0, out = 0, mstart = 0, mlen = 0;
       double warp = 1.0;
       if (len > 0) {
-        const double frac = rng.uniform(cfg.crop_min, cfg.crop_max);
+        const double frac = rng.sample(b).uniform(cfg.crop_min, cfg.crop_max);
         const Index floor_len = std::min(cfg.min_frames, len);
         crop = std::clamp(detail::round_index(frac * static_cast<double>(len)), floor_len, len);
-        start = static_cast<Index>(rng.below(static_cast<std::uint64_t>(len - crop + 1)));
-        warp = std::exp(rng.uniform(log_lo, log_hi));
+        start = static_cast<Index>(rng.sample(b).below(static_cast<std::uint64_t>(len - crop + 1)));
+        warp = std::exp(rng.sample(b).uniform(log_lo, log_hi));
         out = std::max(std::min(cfg.min_frames, crop), detail::round_index(warp * static_cast<double>(crop)));
         const Matrix<T> w = resample_weights(ResampleMode::Linear, crop, out).template cast<T>();
         Matrix<T> s(out, D);
         s.noalias() = w * x.middleRows(b * pad.time + start, crop);
         if (cfg.noise_std > 0.0)
-          for (Index i = 0; i < s.size(); ++i) s.data()[i] += static_cast<T>(rng.normal(0.0, cfg.noise_std));
+          for (Index i = 0; i < s.size(); ++i) s.data()[i] += static_cast<T>(rng.sample(b).normal(0.0, cfg.noise_std));
         mlen = detail::round_index(cfg.mask_fraction * static_cast<double>(out));
         if (mlen > 0) {
-          mstart = static_cast<Index>(rng.below(static_cast<std::uint64_t>(out - mlen + 1)));
+          mstart = static_cast<Index>(rng.sample(b).below(static_cast<std::uint64_t>(out - mlen + 1)));
           s.middleRows(mstart, mlen).setZero();
         }
         samples[static_cast<size_t>(b)] = std::move(s);
@@ -395,8 +396,9 @@ class MultiViewDistillation {
 
   // teacher: G logits [B, K] (global views); student: V >= G logits [B, K], globals first, so student view i
   // is the same crop as teacher view i and that pair is skipped (DINO). value = mean over the G * V - G pairs.
+  // counted > 0: the rows are one shard of a batch of that many samples (dino_loss).
   DistillLoss<T> loss(const std::vector<Matrix<T>>& teacher, const std::vector<Matrix<T>>& student,
-                      double weight = 1.0) const {
+                      double weight = 1.0, Index counted = 0) const {
     const size_t G = teacher.size(), V = student.size();
     if (G == 0 || V < G || (V == G && G < 2))
       throw ShapeError("MultiViewDistillation.loss: need at least one teacher view and student views >= teacher views "
@@ -416,7 +418,7 @@ class MultiViewDistillation {
     for (size_t i = 0; i < G; ++i)
       for (size_t v = 0; v < V; ++v) {
         if (v == i) continue;
-        const Loss<T> l = dino_loss<T>(teacher[i], student[v], center_, cfg_.dino);
+        const Loss<T> l = dino_loss<T>(teacher[i], student[v], center_, cfg_.dino, counted);
         total += static_cast<double>(l.value);
         out.grad[v] += l.grad * scale;
       }
@@ -442,7 +444,7 @@ class MultiViewDistillation {
     std::vector<typename ProjectionHead<T>::Context> ctx(student_features.size());
     for (size_t v = 0; v < student_features.size(); ++v)
       out.student_out.push_back(student_head.forward(student_features[v], student_pads[v], &ctx[v]));
-    DistillLoss<T> l = loss(out.teacher_out, out.student_out, weight);
+    DistillLoss<T> l = loss(out.teacher_out, out.student_out, weight, teacher_pads.at(0).counted_batch());
     out.value = l.value;
     for (size_t v = 0; v < student_features.size(); ++v) out.dfeatures.push_back(student_head.backward(ctx[v], l.grad[v]));
     return out;

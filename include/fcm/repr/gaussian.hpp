@@ -65,7 +65,15 @@ class GaussianBranch {
   Output forward(const Matrix<T>& h, const Padding& pad, Rng* rng, Context* ctx = nullptr) const {
     if (!rng) return forward_with_noise(h, pad, nullptr, ctx);
     Matrix<T> eps(h.rows(), cfg_.dim);
-    for (Index i = 0; i < eps.size(); ++i) eps.data()[i] = static_cast<T>(rng->normal());
+    if (rng->sample_streams() == 0) {
+      for (Index i = 0; i < eps.size(); ++i) eps.data()[i] = static_cast<T>(rng->normal());
+    } else {  // per-sample keys: sample b's noise does not depend on the padding (Rng::sample_keys)
+      const Index per = rng->rows_per_sample(eps.rows()), cols = eps.cols();
+      const std::vector<std::uint64_t> keys = rng->sample_keys();
+      for (Index r = 0; r < eps.rows(); ++r)
+        for (Index c = 0; c < cols; ++c)
+          eps(r, c) = static_cast<T>(keyed_normal(keys[static_cast<size_t>(r / per)], static_cast<std::uint64_t>((r % per) * cols + c)));
+    }
     return forward_with_noise(h, pad, &eps, ctx);
   }
 

@@ -141,7 +141,7 @@ class KinematicLoss {
     require_shape("KinematicLoss pred", pred.rows(), pred.cols(), -1, kFeatures);
     pad.check_rows("KinematicLoss pred", pred.rows());
     require_shape("KinematicLoss target", target.rows(), target.cols(), pred.rows(), kFeatures);
-    if (pad.valid_rows() == 0) throw ShapeError("KinematicLoss: the padding has no valid row, so every mean is undefined");
+    if (pad.counted_rows() == 0) throw ShapeError("KinematicLoss: the padding has no valid row, so every mean is undefined");
 
     KinematicLossResult<T> out;
     // Reconstruction, directly on the normalised features.
@@ -159,10 +159,11 @@ class KinematicLoss {
     zero_padding(err, pad);
     // Derivatives are linear, so D^k(jp) - D^k(jt) = D^k(err): one difference chain per sample.
 
-    const double valid = static_cast<double>(pad.valid_rows());
+    // The counts of the whole batch when pad is a shard of it (Padding::counted_lengths).
+    const double valid = static_cast<double>(pad.counted_rows());
     double n_k[4] = {valid * kJointDims, 0, 0, 0};
-    for (Index b = 0; b < pad.batch; ++b)
-      for (int k = 1; k <= 3; ++k) n_k[k] += static_cast<double>(std::max<Index>(pad.length(b) - k, 0)) * kJointDims;
+    for (const Index len : pad.counted_lengths())
+      for (int k = 1; k <= 3; ++k) n_k[k] += static_cast<double>(std::max<Index>(len - k, 0)) * kJointDims;
     const Index gcols = c.global_height ? 3 : 2;
     const double n_global = valid * static_cast<double>(gcols);
 

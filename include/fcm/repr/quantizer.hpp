@@ -130,13 +130,15 @@ class MultiScaleRvq {
       ScaleCodes sc = make_codes_layout(s, pad);
       // Stack every sample's r_down so that the distances are one GEMM per scale.
       Matrix<T> rd(sc.padding.valid_rows(), d);
+      std::vector<Index> owner;  // the sample of each row of rd, for its random stream
       for (Index b = 0, o = 0; b < pad.batch; ++b) {
         const Index n = pad.length(b), m = sc.padding.length(b);
         if (n == 0) continue;
         rd.middleRows(o, m).noalias() = weights.get(ResampleMode::Area, n, m) * r.middleRows(b * pad.time, n);
+        owner.insert(owner.end(), static_cast<size_t>(m), b);
         o += m;
       }
-      const std::vector<Index> ids = nearest(rd, cb, cb_sq, rng);
+      const std::vector<Index> ids = nearest(rd, cb, cb_sq, rng, owner);
       for (Index b = 0, o = 0; b < pad.batch; ++b) {
         const Index n = pad.length(b), m = sc.padding.length(b);
         if (n == 0) continue;
@@ -166,7 +168,8 @@ class MultiScaleRvq {
       out.codes.push_back(std::move(sc));
     }
 
-    const double denom = static_cast<double>(valid) * static_cast<double>(d) * static_cast<double>(n_scales);
+    // The whole batch's valid rows when pad is a shard of it (Padding::counted_rows).
+    const double denom = static_cast<double>(pad.counted_rows()) * static_cast<double>(d) * static_cast<double>(n_scales);
     out.commit_loss = valid > 0 ? static_cast<T>(commit / denom) : T(0);
     out.z_q = f;  // = z_e + (f - z_e) in value; padded rows of f are 0
     fill_usage_stats(out, usage);
@@ -283,6 +286,49 @@ class MultiScaleRvq {
     return st;
   }
 
+  // The context of a whole batch from its shards' (data-parallel training, fcm/train/data_parallel.hpp), in
+  // batch order: vectors and ids in the order one forward over the whole batch lists them (scale-major,
+  // then sample-major), so that update_codebook adds the same rows in the same order and a restart draws
+  // the same rows. Only what update_codebook reads is filled (pad, vectors, ids).
+  Context merge_contexts(const std::vector<Context>& shards) const {
+    Context out;
+    std::vector<Index> lengths;
+    Index time = 0, rows = 0;
+    for (const Context& c : shards) {
+      lengths.insert(lengths.end(), c.pad.lengths.begin(), c.pad.lengths.end());
+      time = std::max(time, c.pad.time);
+      rows += c.vectors.rows();
+    }
+    out.pad = Padding(time, std::move(lengths));
+    out.vectors.resize(rows, cfg_.code_dim);
+    out.ids.reserve(static_cast<size_t>(rows));
+    std::vector<Index> at(shards.size(), 0);  // each shard's next row
+    Index o = 0;
+    for (Index s : cfg_.scales)
+      for (size_t i = 0; i < shards.size(); ++i) {
+        const Context& c = shards[i];
+        const Index m = make_codes_layout(s, c.pad).padding.valid_rows();
+        if (at[i] + m > c.vectors.rows() || c.vectors.rows() != static_cast<Index>(c.ids.size()))
+          throw ShapeError("MultiScaleRvq.merge_contexts: shard " + std::to_string(i) + " holds " +
+                           std::to_string(c.vectors.rows()) + " vectors, fewer than its padding's scales need");
+        out.vectors.middleRows(o, m) = c.vectors.middleRows(at[i], m);
+        out.ids.insert(out.ids.end(), c.ids.begin() + at[i], c.ids.begin() + at[i] + m);
+        at[i] += m;
+        o += m;
+      }
+    return out;
+  }
+
+  // The batch statistics (batch_usage, perplexity, vectors) of the codes `ids` (a merged context's).
+  QuantizerOutput<T> usage_of(const std::vector<Index>& ids) const {
+    std::vector<Index> usage(static_cast<size_t>(cfg_.codebook_size), 0);
+    for (Index k : ids)
+      if (k >= 0 && k < cfg_.codebook_size) ++usage[static_cast<size_t>(k)];
+    QuantizerOutput<T> out;
+    fill_usage_stats(out, usage);
+    return out;
+  }
+
   // Sets the codebook and marks it initialised (EMA sums = codebook, counts = 1, as MoMask's first batch).
   void set_codebook(const Matrix<T>& codebook) {
     require_shape("MultiScaleRvq.set_codebook codebook", codebook.rows(), codebook.cols(), cfg_.codebook_size,
@@ -347,7 +393,9 @@ class MultiScaleRvq {
 
   // Row-wise argmin of ||x||^2 - 2 x e_k + ||e_k||^2 (the ||x||^2 term is dropped: constant per row), strict
   // '<' so that ties go to the lowest index. With a temperature and an Rng: argmax(-dist / temp + Gumbel).
-  std::vector<Index> nearest(const Matrix<T>& x, const Matrix<T>& cb, const RowVector<T>& cb_sq, Rng* rng) const {
+  // owner[i]: the sample of row i (its stream, Rng::sample).
+  std::vector<Index> nearest(const Matrix<T>& x, const Matrix<T>& cb, const RowVector<T>& cb_sq, Rng* rng,
+                             const std::vector<Index>& owner) const {
     std::vector<Index> ids(static_cast<size_t>(x.rows()), 0);
     if (x.rows() == 0) return ids;
     Matrix<T> dist(x.rows(), cb.rows());
@@ -357,11 +405,12 @@ class MultiScaleRvq {
     for (Index i = 0; i < x.rows(); ++i) {
       double best = std::numeric_limits<double>::infinity();
       Index arg = 0;
+      Rng* stream = sample ? &rng->sample(owner[static_cast<size_t>(i)]) : nullptr;
       for (Index k = 0; k < cb.rows(); ++k) {
         double v = static_cast<double>(dist(i, k));
         if (sample) {
-          double u = rng->uniform();
-          while (u <= 0.0) u = rng->uniform();
+          double u = stream->uniform();
+          while (u <= 0.0) u = stream->uniform();
           v = v / cfg_.sample_temperature + std::log(-std::log(u));  // -(-v/temp + Gumbel)
         }
         if (v < best) {

@@ -152,7 +152,9 @@ inline constexpr Index kVaeMinFrames = 4;  // shortest sample with at least one 
 inline Padding vae_halved_padding(const Padding& pad) {
   std::vector<Index> lengths(pad.lengths.size());
   for (size_t b = 0; b < lengths.size(); ++b) lengths[b] = pad.lengths[b] / 2;
-  return Padding(pad.time / 2, std::move(lengths));
+  Padding out(pad.time / 2, std::move(lengths));
+  for (Index l : pad.whole) out.whole.push_back(l / 2);  // a shard's whole batch, through the same map
+  return out;
 }
 
 // The latent frames' Padding of a motion batch: time floor(floor(T/2)/2), length likewise per sample.

@@ -84,7 +84,7 @@ class WordTextEncoder {
     std::vector<Index> ids = tokens.ids;
     if (training && cfg_.unk_dropout > 0.0)
       for (Index r = 0; r < pad.rows(); ++r)
-        if (pad.valid(r) && ids[static_cast<size_t>(r)] >= Vocabulary::first_word_id && rng->uniform() < cfg_.unk_dropout)
+        if (pad.valid(r) && ids[static_cast<size_t>(r)] >= Vocabulary::first_word_id && rng->sample(r / pad.time).uniform() < cfg_.unk_dropout)
           ids[static_cast<size_t>(r)] = Vocabulary::unk_id;
 
     if (ctx) {

@@ -16,7 +16,7 @@
 //              extra pass; local views: student encoder + mu head in training mode, one pass each
 //   loss     = weight(step) * mean over the 2 * (2 + L) - 2 pairs of DINO's cross-entropy; gradients go back
 //              through the student head, the mu head and the encoder and add to the reconstruction's
-//   centre   <- EMA of the teacher logits (after the loss, as DINO)
+//   centre   <- EMA of the teacher logits (update_center, by the trainer after the optimiser step)
 // After the optimiser step, Trainer calls update_teacher(): theta_t <- m theta_t + (1 - m) theta_s with DINO's
 // cosine momentum 0.996 -> 1 over the stage's steps. With weight(step) == 0 (warm-up start, after the decay)
 // nothing is computed; the teacher is still updated, so it stays the EMA of the student.
@@ -121,6 +121,7 @@ class Distiller {
                        Encoder& encoder, Linear<T>& mu_head, Rng& rng, std::int64_t step) {
     DistillResult<T> out;
     out.weight = weight(step);
+    teacher_logits_.clear();
     if (out.weight == 0.0) return out;
     const std::vector<View<T>> views = make_views(x, frames, views_, rng);
 
@@ -146,9 +147,20 @@ class Distiller {
     out.value = static_cast<double>(s.value);
     out.dmu = s.dfeatures[0] + s.dfeatures[1];
     for (size_t l = 0; l < L; ++l) encoder.backward(enc_ctx[l], mu_head.backward(mu_ctx[l], s.dfeatures[2 + l]));
-    mv_.update_center(s.teacher_out);
-    center_.value = mv_.center();
+    teacher_logits_ = s.teacher_out;
     return out;
+  }
+
+  // The teacher logits of the last run() per global view ([B, K]; empty when its weight was 0), for the centre
+  // update after the step (data-parallel training merges the shards' first).
+  const std::vector<Matrix<T>>& teacher_logits() const { return teacher_logits_; }
+
+  // c <- m c + (1 - m) mean of the teacher logits (DINO's centre). Called after the optimiser step: only the
+  // next step's loss reads the centre.
+  void update_center(const std::vector<Matrix<T>>& teacher) {
+    mv_.center() = center_.value;
+    mv_.update_center(teacher);
+    center_.value = mv_.center();
   }
 
   // After the optimiser step of `step` (0-based): the EMA teacher follows the student.
@@ -191,6 +203,7 @@ class Distiller {
   ProjectionHead<T> teacher_head_;
   MultiViewDistillation<T> mv_;
   Parameter<T> center_;
+  std::vector<Matrix<T>> teacher_logits_;
 };
 
 }  // namespace fcm::train

@@ -111,6 +111,9 @@ struct FlowStepRecord {
 // The loss the loop checks for NaN / inf (TrainLoop, train/trainer.hpp).
 inline std::vector<std::pair<const char*, double>> loss_terms(const FlowStepRecord& r) { return {{"flow", r.loss}}; }
 
+// The record's fields that are sums over a batch's shards (data-parallel training, train/trainer.hpp).
+inline std::vector<double*> summed_terms(FlowStepRecord& r) { return {&r.loss}; }
+
 inline const char* flow_csv_header() { return "step,loss,heldout_loss,lr,grad_norm,frames_per_s"; }
 
 inline std::string csv_row(const FlowStepRecord& r) {

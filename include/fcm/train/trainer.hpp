@@ -36,9 +36,11 @@
 #include "fcm/optim/schedule.hpp"
 #include "fcm/train/autoencoder.hpp"
 #include "fcm/train/config.hpp"
+#include "fcm/train/data_parallel.hpp"
 
 #include <chrono>
 #include <cstdint>
+#include <exception>
 #include <filesystem>
 #include <iomanip>
 #include <map>
@@ -161,6 +163,17 @@ class EpochPlan {
   size_t per_epoch_ = 0;
 };
 
+// The quantizer's context type inside a model context (an empty struct for a representation without one).
+template <class C>
+struct QuantizerContextOf {
+  struct type {};
+};
+template <class C>
+  requires requires(C& c) { c.repr.quantizer; }
+struct QuantizerContextOf<C> {
+  using type = std::remove_cvref_t<decltype(std::declval<C&>().repr.quantizer)>;
+};
+
 }  // namespace detail
 
 // The loop; a stage S derives from TrainLoop<S, T, Source, Record>, befriends it and provides: trained() (the
@@ -181,16 +194,50 @@ class TrainLoop {
   }
   void set_progress(std::ostream* progress) { progress_ = progress; }
 
+  // Data-parallel training (fcm/train/data_parallel.hpp): this loop is rank comm->rank() of comm (which must
+  // outlive it; nullptr: one process), each step's batch split into comm->size() x dp.micro_batches shards.
+  // Every rank must call train_step / run / save / load in the same order.
+  void set_data_parallel(Communicator* comm, DataParallelConfig dp = {}) {
+    if (dp.micro_batches < 1)
+      throw ConfigError(who() + ": micro_batches must be >= 1, got " + std::to_string(dp.micro_batches));
+    if (dp.bucket_bytes < sizeof(T))
+      throw ConfigError(who() + ": bucket_bytes must hold one gradient value, got " + std::to_string(dp.bucket_bytes));
+    if constexpr (!kShardable) {
+      if ((comm && comm->size() > 1) || dp.micro_batches > 1)
+        throw ConfigError(who() + ": this stage's loss does not split into shards (its record has no summed_terms: "
+                          "a contrastive loss couples the samples of a batch), so it trains in one process only");
+    }
+    comm_ = comm;
+    dp_ = dp;
+  }
+  // Whether the stage's losses add up over shards (its Record has summed_terms, found by argument-dependent
+  // lookup): only then can it train data-parallel.
+  static constexpr bool kShardable = requires(Record& r) { summed_terms(r); };
+  int rank() const { return comm_ ? comm_->rank() : 0; }
+  int ranks() const { return comm_ ? comm_->size() : 1; }
+  size_t shards() const { return static_cast<size_t>(ranks()) * static_cast<size_t>(dp_.micro_batches); }
+  const StepTimes& last_step_times() const { return times_; }
+
   // One optimiser step.
   Record train_step() {
     const auto t0 = std::chrono::steady_clock::now();
     const std::int64_t s = step_;
     const auto [epoch, k, indices] = plan_.locate(s);
-    const data::Batch batch = batcher_.make(indices, epoch, k);
-    Rng rng(self().step_seed(s));
     auto&& trained = self().trained();
-    zero_grad<T>(trained);
-    Record rec = self().forward_backward(batch, rng, s);
+    Record rec;
+    Index frames = 0;
+    times_ = {};
+    if (shards() == 1) {
+      const data::Batch batch = batcher_.make(indices, epoch, k);
+      Rng streams = Rng::with_sample_streams(self().step_seed(s), 0, indices.size());
+      zero_grad<T>(trained);
+      rec = self().forward_backward(batch, streams, s);
+      frames = batch.padding.valid_rows();
+    } else if constexpr (kShardable) {
+      rec = sharded_forward_backward(indices, epoch, k, s, frames);
+    }
+    // The step's own stream (the per-sample streams are the forward's): the same on every rank.
+    Rng rng(self().step_seed(s));
     // A NaN or inf stops the run here, before the update: the parameters, the optimiser state and every
     // checkpoint on disk stay those of the last good step.
     for (const auto& [name, value] : loss_terms(rec))
@@ -213,7 +260,7 @@ class TrainLoop {
     step_ = s + 1;
     rec.step = step_;
     const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    rec.frames_per_s = secs > 0 ? static_cast<double>(batch.padding.valid_rows()) / secs : 0.0;
+    rec.frames_per_s = secs > 0 ? static_cast<double>(frames) / secs : 0.0;
     if (self().evaluate(rec) || rec.step % cfg_.log.every == 0 || rec.step == optim_.steps) report(rec);
     return rec;
   }
@@ -234,7 +281,38 @@ class TrainLoop {
   // Writes the checkpoint as one StagedFiles generation (fcm/io/checksums.hpp): killed at any moment, dir
   // holds this checkpoint or the previous one whole, with a SHA256SUMS that covers it. On a write error (a
   // full disk) the previous checkpoint stays as it was and the IoError says so.
+  // Data-parallel: every rank checks first that all hold the same parameters (parameter_digest); rank 0
+  // writes; a failure on rank 0 stops every rank.
   void save(const std::filesystem::path& dir) {
+    if (ranks() == 1) return write_checkpoint(dir);
+    Communicator& comm = *comm_;
+    auto&& trained = self().trained();
+    const std::uint64_t mine = parameter_digest<T>(trained);
+    std::vector<std::uint64_t> all(static_cast<size_t>(comm.size()));
+    comm.allgather(&mine, sizeof(mine), all.data());
+    for (size_t r = 1; r < all.size(); ++r)
+      if (all[r] != all[0]) {
+        std::ostringstream m;
+        m << who() << " stage " << stage_ << " step " << step_ << ": the ranks hold different parameters (digest of rank 0 "
+          << std::hex << all[0] << ", of rank " << std::dec << r << " " << std::hex << all[r] << std::dec
+          << "); the checkpoint was not written, " << dir.string() << " keeps the previous one";
+        throw RankError(m.str());
+      }
+    std::string error;
+    std::exception_ptr failure;
+    if (comm.rank() == 0) {
+      try {
+        write_checkpoint(dir);
+      } catch (const std::exception& e) {
+        error = e.what();
+        failure = std::current_exception();
+      }
+    }
+    agree(comm, error, failure, "saving the checkpoint of step " + std::to_string(step_));
+  }
+
+ private:
+  void write_checkpoint(const std::filesystem::path& dir) {
     ModuleSaveOptions mo;
     mo.dtype = detail::exact_dtype<T>();
     mo.metadata = {{"step", std::to_string(step_)}, {"stage", std::to_string(stage_)}, {"format", "fcm-train-1"}};
@@ -252,6 +330,7 @@ class TrainLoop {
     }
   }
 
+ public:
   // Files of the checkpoint directory the caller writes once (stage 3's config.json) that every checkpoint's
   // SHA256SUMS covers unchanged.
   void keep_in_checkpoint(std::string name) { kept_.push_back(std::move(name)); }
@@ -296,6 +375,10 @@ class TrainLoop {
   void add_metadata(std::map<std::string, std::string>&) const {}
   void save_own_files(const std::filesystem::path&, const ModuleSaveOptions&) {}
   void load_own_files(const std::filesystem::path&, std::int64_t) {}
+  // Data-parallel: what the step after the update needs of this shard's forward (written after each shard),
+  // and all shards' of the step, in batch order (they may also set the record's whole-batch statistics).
+  void write_shard_state(ByteWriter&) {}
+  void merge_shard_states(const std::vector<std::vector<char>>&, Record&) {}
 
   TrainConfig cfg_;
   OptimConfig optim_;
@@ -304,7 +387,155 @@ class TrainLoop {
  private:
   S& self() { return static_cast<S&>(*this); }
 
+  // The trainable parameters, in visit order.
+  std::vector<Parameter<T>*> trainable_parameters() {
+    std::vector<Parameter<T>*> out;
+    auto&& trained = self().trained();
+    for_each_parameter<T>(trained, [&](const std::string&, Parameter<T>& p) {
+      if (p.trainable) out.push_back(&p);
+    });
+    return out;
+  }
+
+  // This rank's shards of step s (module comment of data_parallel.hpp): forward-backward of each, then one
+  // exchange of statuses, records and shard states, then the gradients bucket by bucket. On return the
+  // trainable gradients and the record are the whole batch's, identical on every rank.
+  Record sharded_forward_backward(const std::vector<size_t>& indices, std::uint64_t epoch, size_t k, std::int64_t s,
+                                  Index& frames) {
+    using clock = std::chrono::steady_clock;
+    const auto t0 = clock::now();
+    SingleProcess single;
+    Communicator& comm = comm_ ? *comm_ : single;
+    const size_t B = indices.size(), n_shards = shards(), M = static_cast<size_t>(dp_.micro_batches);
+    const std::vector<Parameter<T>*> params = trainable_parameters();
+    size_t n = 0;
+    for (const Parameter<T>* p : params) n += static_cast<size_t>(p->grad.size());
+
+    std::vector<std::vector<T>> grads(M);
+    std::vector<Record> recs;
+    ByteWriter mine;  // status, then per shard: valid frames, the record's summed terms, the shard's state
+    std::string error;
+    std::exception_ptr failure;
+    std::vector<std::vector<char>> states;
+    Index my_frames = 0;
+    std::ptrdiff_t first_used = -1;  // this rank's first shard with samples
+    try {
+      const std::vector<Index> whole = batcher_.crop_lengths(indices, epoch, k);
+      for (size_t i = 0; i < M; ++i) {
+        const size_t g = static_cast<size_t>(comm.rank()) * M + i, a = B * g / n_shards, b = B * (g + 1) / n_shards;
+        if (a == b) {  // a batch with fewer samples than shards (an epoch's last): this shard adds nothing
+          grads[i].assign(n, T(0));
+          recs.emplace_back();
+          states.emplace_back();
+          continue;
+        }
+        if (first_used < 0) first_used = static_cast<std::ptrdiff_t>(i);
+        const std::vector<size_t> part(indices.begin() + static_cast<std::ptrdiff_t>(a),
+                                       indices.begin() + static_cast<std::ptrdiff_t>(b));
+        data::Batch batch = batcher_.make(part, epoch, k, a);
+        batch.padding.whole = whole;
+        Rng streams = Rng::with_sample_streams(self().step_seed(s), a, b - a);
+        auto&& trained = self().trained();
+        zero_grad<T>(trained);
+        recs.push_back(self().forward_backward(batch, streams, s));
+        my_frames += batch.padding.valid_rows();
+        grads[i].resize(n);
+        size_t o = 0;
+        for (const Parameter<T>* p : params) {
+          std::copy(p->grad.data(), p->grad.data() + p->grad.size(), grads[i].begin() + static_cast<std::ptrdiff_t>(o));
+          o += static_cast<size_t>(p->grad.size());
+        }
+        ByteWriter st;
+        self().write_shard_state(st);
+        states.push_back(std::move(st.bytes()));
+      }
+    } catch (const std::exception& e) {
+      error = e.what();
+      if (error.empty()) error = "an exception without a message";
+      failure = std::current_exception();
+    }
+    const auto t1 = clock::now();
+    mine.put_string(error);
+    if (error.empty())
+      for (size_t i = 0; i < M; ++i) {
+        std::vector<double> terms;
+        for (double* v : summed_terms(recs[i])) terms.push_back(*v);
+        mine.put_vector(terms);
+        mine.put_vector(states[i]);
+      }
+    mine.put<std::int64_t>(my_frames);
+    const auto all = allgather_bytes(comm, mine.bytes());
+    std::vector<std::vector<double>> terms;
+    std::vector<std::vector<char>> all_states;
+    frames = 0;
+    for (size_t r = 0; r < all.size(); ++r) {
+      ByteReader rd(all[r]);
+      const std::string e = rd.get_string();
+      if (!e.empty()) {
+        if (failure && comm.rank() == 0) std::rethrow_exception(failure);
+        throw RankError("rank " + std::to_string(r) + " of " + std::to_string(all.size()) + " failed at step " +
+                        std::to_string(s + 1) + " of " + who() + " stage " + std::to_string(stage_) + ": " + e);
+      }
+      for (size_t i = 0; i < M; ++i) {
+        terms.push_back(rd.template get_vector<double>());
+        all_states.push_back(rd.template get_vector<char>());
+      }
+      frames += static_cast<Index>(rd.template get<std::int64_t>());
+    }
+    // The record: this rank's first non-empty shard's (for what is not a sum), the summed terms added in
+    // shard order (an empty shard's are 0).
+    Record rec = first_used >= 0 ? recs[static_cast<size_t>(first_used)] : Record{};
+    const std::vector<double*> fields = summed_terms(rec);
+    for (size_t f = 0; f < fields.size(); ++f) {
+      double v = terms[0].at(f);
+      for (size_t g = 1; g < terms.size(); ++g) v += terms[g].at(f);
+      *fields[f] = v;
+    }
+    self().merge_shard_states(all_states, rec);
+    const auto t2 = clock::now();
+
+    // Gradients, bucket by bucket in parameter order.
+    std::vector<T> sum(n);
+    const size_t per = std::max<size_t>(1, dp_.bucket_bytes / sizeof(T));
+    std::vector<T> send, recv;
+    for (size_t o = 0; o < n; o += per) {
+      const size_t len = std::min(per, n - o);
+      if (dp_.reduction == GradientReduction::Ordered) {
+        send.resize(M * len);
+        for (size_t i = 0; i < M; ++i)
+          std::copy(grads[i].begin() + static_cast<std::ptrdiff_t>(o), grads[i].begin() + static_cast<std::ptrdiff_t>(o + len),
+                    send.begin() + static_cast<std::ptrdiff_t>(i * len));
+        recv.resize(n_shards * len);
+        comm.allgather(send.data(), M * len * sizeof(T), recv.data());
+        T* out = sum.data() + o;
+        std::copy(recv.begin(), recv.begin() + static_cast<std::ptrdiff_t>(len), out);
+        for (size_t g = 1; g < n_shards; ++g) {
+          const T* in = recv.data() + g * len;
+          for (size_t j = 0; j < len; ++j) out[j] += in[j];
+        }
+      } else {
+        T* out = sum.data() + o;
+        std::copy(grads[0].begin() + static_cast<std::ptrdiff_t>(o), grads[0].begin() + static_cast<std::ptrdiff_t>(o + len), out);
+        for (size_t i = 1; i < M; ++i)
+          for (size_t j = 0; j < len; ++j) out[j] += grads[i][o + j];
+        comm.allreduce_sum(out, len);
+      }
+    }
+    size_t o = 0;
+    for (Parameter<T>* p : params) {
+      std::copy(sum.begin() + static_cast<std::ptrdiff_t>(o), sum.begin() + static_cast<std::ptrdiff_t>(o + static_cast<size_t>(p->grad.size())),
+                p->grad.data());
+      o += static_cast<size_t>(p->grad.size());
+    }
+    const auto t3 = clock::now();
+    times_.compute = std::chrono::duration<double>(t1 - t0).count();
+    times_.other = std::chrono::duration<double>(t2 - t1).count();
+    times_.reduce = std::chrono::duration<double>(t3 - t2).count();
+    return rec;
+  }
+
   void report(const Record& r) {
+    if (rank() != 0) return;  // rank 0 logs for the group
     if (csv_) *csv_ << csv_row(r) << std::endl;
     if (!progress_) return;
     const double el = std::chrono::duration<double>(std::chrono::steady_clock::now() - run_start_).count();
@@ -328,6 +559,9 @@ class TrainLoop {
   std::chrono::steady_clock::time_point run_start_ = std::chrono::steady_clock::now();
   std::int64_t run_first_ = 0;
   std::vector<std::string> kept_;
+  Communicator* comm_ = nullptr;
+  DataParallelConfig dp_;
+  StepTimes times_;
 };
 
 
@@ -343,6 +577,13 @@ inline std::vector<std::pair<const char*, double>> loss_terms(const StepRecord& 
   const StepLosses& l = r.losses;
   return {{"rec", l.rec}, {"fk", l.fk}, {"vel", l.vel}, {"acc", l.acc}, {"jerk", l.jerk}, {"global", l.global},
           {"commit", l.commit}, {"kl", l.kl}, {"dis", l.dis}, {"total", l.total}};
+}
+
+// The record's fields that are sums over a batch's shards (each shard's loss is its part of the whole
+// batch's mean); data-parallel training adds them in shard order (found by argument-dependent lookup).
+inline std::vector<double*> summed_terms(StepRecord& r) {
+  StepLosses& l = r.losses;
+  return {&l.rec, &l.fk, &l.vel, &l.acc, &l.jerk, &l.global, &l.commit, &l.kl, &l.dis, &l.total};
 }
 
 inline const char* csv_header() {
@@ -426,7 +667,82 @@ class Trainer : public TrainLoop<Trainer<R, Source>, typename R::Scalar, Source,
   void after_update(Rng& rng, std::int64_t s) {
     model_.update_codebook(ctx_, rng);
     if constexpr (HasLatentBranch<R>) {
-      if (distill_) distill_->update_teacher(model_.encoder(), model_.representation().latent().mu_head(), s);
+      if (distill_) {
+        const std::vector<Matrix<T>>& teacher = merged_teacher_.empty() ? distill_->teacher_logits() : merged_teacher_;
+        if (!teacher.empty()) distill_->update_center(teacher);
+        merged_teacher_.clear();
+        distill_->update_teacher(model_.encoder(), model_.representation().latent().mu_head(), s);
+      }
+    }
+  }
+
+  // Data-parallel (TrainLoop): a shard's codebook context and teacher logits, merged into the whole batch's.
+  static constexpr bool kHasQuantizer = requires(typename Model::Context& c) { c.repr.quantizer; };
+
+  void write_shard_state(ByteWriter& w) {
+    w.put<std::uint8_t>(ctx_.has_repr ? 1 : 0);
+    if constexpr (kHasQuantizer) {
+      if (ctx_.has_repr) {
+        const auto& q = ctx_.repr.quantizer;
+        w.put_padding(q.pad);
+        w.put_matrix(q.vectors);
+        w.put_vector(q.ids);
+      }
+    }
+    const std::vector<Matrix<T>> none;
+    const std::vector<Matrix<T>>& teacher = distill_ ? distill_->teacher_logits() : none;
+    w.put<std::uint64_t>(teacher.size());
+    for (const Matrix<T>& t : teacher) w.put_matrix(t);
+  }
+
+  void merge_shard_states(const std::vector<std::vector<char>>& shards, StepRecord& rec) {
+    using QContext = typename detail::QuantizerContextOf<typename Model::Context>::type;
+    std::vector<QContext> contexts;
+    std::vector<std::vector<Matrix<T>>> teachers;
+    bool has_repr = false;
+    for (const std::vector<char>& bytes : shards) {
+      if (bytes.empty()) continue;  // a shard without samples
+      ByteReader rd(bytes);
+      has_repr = rd.get<std::uint8_t>() != 0;
+      if constexpr (kHasQuantizer) {
+        if (has_repr) {
+          QContext q;
+          q.pad = rd.get_padding();
+          q.vectors = rd.template get_matrix<T>();
+          q.ids = rd.template get_vector<Index>();
+          contexts.push_back(std::move(q));
+        }
+      }
+      std::vector<Matrix<T>> t(static_cast<size_t>(rd.get<std::uint64_t>()));
+      for (Matrix<T>& m : t) m = rd.template get_matrix<T>();
+      teachers.push_back(std::move(t));
+    }
+    ctx_.has_repr = has_repr;
+    if constexpr (kHasQuantizer) {
+      if (has_repr) {
+        auto& quantizer = model_.representation().quantizer();
+        static_assert(requires { quantizer.merge_contexts(contexts); quantizer.usage_of(contexts[0].ids); },
+                      "fcm::train::Trainer: data-parallel training needs the Quantizer's merge_contexts(shard contexts) "
+                      "and usage_of(ids), so that its codebook update sees the whole batch");
+        ctx_.repr.quantizer = quantizer.merge_contexts(contexts);
+        const auto usage = quantizer.usage_of(ctx_.repr.quantizer.ids);
+        rec.losses.usage = usage.batch_usage;
+        rec.losses.perplexity = usage.perplexity;
+      }
+    }
+    merged_teacher_.clear();
+    if (!teachers.empty() && !teachers[0].empty()) {
+      for (size_t v = 0; v < teachers[0].size(); ++v) {
+        Index rows = 0;
+        for (const auto& t : teachers) rows += t.at(v).rows();
+        Matrix<T> all(rows, teachers[0][v].cols());
+        Index o = 0;
+        for (const auto& t : teachers) {
+          all.middleRows(o, t[v].rows()) = t[v];
+          o += t[v].rows();
+        }
+        merged_teacher_.push_back(std::move(all));
+      }
     }
   }
 
@@ -457,6 +773,7 @@ class Trainer : public TrainLoop<Trainer<R, Source>, typename R::Scalar, Source,
   const KinematicLoss<T>& loss_;
   std::unique_ptr<Distiller<T>> distill_;
   typename Model::Context ctx_;  // this step's, for the codebook update after the optimiser step
+  std::vector<Matrix<T>> merged_teacher_;  // data-parallel: the whole batch's teacher logits
 };
 
 }  // namespace fcm::train
