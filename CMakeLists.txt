@@ -12,6 +12,7 @@ option(FCM_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer"
 option(FCM_SANITIZE_THREAD "Build with ThreadSanitizer (the threaded tests: the `tsan` preset)" OFF)
 option(FCM_FUZZ "Build the libFuzzer harnesses of tests/fuzz (clang)" OFF)
 option(FCM_TOOL_GENERATE_ONLY "Build flowcomotion with generate, convert and view only (scripts/demo.sh)" OFF)
+option(FCM_WITH_MPI "Build the optional fcm::mpi component (data-parallel training) when MPI is found" ON)
 
 if(PROJECT_IS_TOP_LEVEL AND NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
@@ -31,6 +32,24 @@ target_include_directories(fcm INTERFACE
   $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
 target_compile_features(fcm INTERFACE cxx_std_20)
 target_link_libraries(fcm INTERFACE Eigen3::Eigen xtensor nlohmann_json::nlohmann_json range-v3::range-v3)
+
+# The optional MPI component: fcm/train/mpi.hpp's communicator for `mpirun -np N flowcomotion train`
+# (docs/distributed.md). The header-only core never needs it; off, or absent MPI, leaves everything else as is.
+set(FCM_HAVE_MPI OFF)
+if(FCM_WITH_MPI)
+  find_package(MPI COMPONENTS CXX QUIET)
+  if(MPI_CXX_FOUND)
+    set(FCM_HAVE_MPI ON)
+    add_library(fcm_mpi INTERFACE)
+    add_library(fcm::mpi ALIAS fcm_mpi)
+    set_target_properties(fcm_mpi PROPERTIES EXPORT_NAME mpi)
+    target_link_libraries(fcm_mpi INTERFACE fcm MPI::MPI_CXX)
+    target_compile_definitions(fcm_mpi INTERFACE FCM_WITH_MPI=1)
+    message(STATUS "fcm: MPI ${MPI_CXX_VERSION} found: building the fcm::mpi component")
+  else()
+    message(STATUS "fcm: MPI not found: no fcm::mpi component (data-parallel training needs libopenmpi-dev)")
+  endif()
+endif()
 
 # Flags for this project's own binaries (never pushed onto consumers: arch flags are the consumer's choice,
 # and mixing them across translation units breaks the ODR of inline SIMD code).
@@ -70,6 +89,10 @@ endif()
 
 # Installation and the exported package: find_package(fcm CONFIG REQUIRED) + fcm::fcm.
 install(TARGETS fcm EXPORT fcmTargets)
+if(FCM_HAVE_MPI)
+  install(TARGETS fcm_mpi EXPORT fcmMpiTargets)
+  install(EXPORT fcmMpiTargets NAMESPACE fcm:: DESTINATION ${CMAKE_INSTALL_DATADIR}/cmake/fcm)
+endif()
 install(DIRECTORY include/fcm DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
 set(FCM_CMAKE_DIR ${CMAKE_INSTALL_DATADIR}/cmake/fcm)
 install(EXPORT fcmTargets NAMESPACE fcm:: DESTINATION ${FCM_CMAKE_DIR})

@@ -31,6 +31,9 @@ else()
     cli/check_prompts.cpp cli/prepare_dataset.cpp cli/variant_configs.cpp PROPERTIES UNITY_GROUP tool_b)
 endif()
 target_link_libraries(flowcomotion PRIVATE fcm::fcm fcm_build_flags CLI11::CLI11)
+if(FCM_HAVE_MPI AND NOT FCM_TOOL_GENERATE_ONLY)
+  target_link_libraries(flowcomotion PRIVATE fcm::mpi)  # train under mpirun (docs/distributed.md)
+endif()
 set_target_properties(flowcomotion PROPERTIES UNITY_BUILD ON UNITY_BUILD_MODE GROUP)
 target_compile_definitions(flowcomotion PRIVATE FCM_TOOL_VERSION="${PROJECT_VERSION}"
   FCM_DEFAULT_MODEL_DIR="${PROJECT_SOURCE_DIR}/models/flowcomotion-small")
@@ -107,6 +110,15 @@ if(FCM_BUILD_TESTS)
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/retarget_test.py
       --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR})
   set_tests_properties(cli_retarget PROPERTIES TIMEOUT 300)
+  # mpirun -np 2 / 3 flowcomotion train: = micro-batches bit for bit, = the whole batch to tolerance, resume with
+  # another rank count, a killed rank, a data error on one rank (docs/distributed.md).
+  if(FCM_HAVE_MPI)
+    find_program(FCM_MPIRUN NAMES mpirun mpiexec HINTS ${MPIEXEC_EXECUTABLE})
+    add_test(NAME cli_parallel
+      COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/parallel_test.py
+        --binary $<TARGET_FILE:flowcomotion> --data-dir ${FCM_DATA_DIR} --mpirun ${FCM_MPIRUN})
+    set_tests_properties(cli_parallel PROPERTIES TIMEOUT 900)
+  endif()
   # The README's main job: scripts/demo.sh on a copy of the project (its own generate-only build), BVH and HTML out.
   add_test(NAME demo_first_motion
     COMMAND ${FCM_SYSTEM_PYTHON} ${PROJECT_SOURCE_DIR}/tests/cli/demo_test.py --source ${PROJECT_SOURCE_DIR})

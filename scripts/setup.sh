@@ -25,6 +25,8 @@ test_packages=(
   python3-scipy
   # third-party checks of our outputs: Blender imports exported BVH; headless Chromium renders the viewer
   blender chromium fonts-dejavu-core
+  # data-parallel training (the optional fcm::mpi component; docs/distributed.md) and its mpirun tests
+  openmpi-bin libopenmpi-dev
 )
 # The Khronos glTF validator runs on Node.js (install_gltf_validator below); Debian's nodejs and npm unless
 # the machine has a node and npm already (this kind of machine comes with NodeSource's, which conflict).

@@ -52,6 +52,11 @@ struct UsageError : std::runtime_error {
   using std::runtime_error::runtime_error;
 };
 
+// A failure already reported by another process (rank 0 of a data-parallel run): exit status 1, no message.
+struct SilentFailure : std::runtime_error {
+  SilentFailure() : std::runtime_error("") {}
+};
+
 // The commands, in the order of `flowcomotion --help`. Each adds its subcommand, options and a callback
 // that runs it once parsing has succeeded.
 void add_convert(CLI::App& app);

@@ -120,6 +120,8 @@ int main(int argc, char** argv) {
     return fail(std::string(e.what()) + " (see " + help + ")", 2);
   } catch (const fcm_cli::UsageError& e) {
     return fail(e.what(), 2);
+  } catch (const fcm_cli::SilentFailure&) {
+    return 1;
   } catch (const std::bad_alloc&) {
     return fail("out of memory", 1);
   } catch (const std::exception& e) {

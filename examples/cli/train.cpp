@@ -37,12 +37,17 @@
 #include "fcm/run/directory.hpp"
 #include "fcm/train/flow_stage.hpp"
 #include "fcm/train/trainer.hpp"
+#ifdef FCM_WITH_MPI
+#include "fcm/train/mpi.hpp"
+#endif
 
 #include <algorithm>
 #include <cmath>
 #include <fstream>
 #include <type_traits>
 #include <iostream>
+#include <memory>
+#include <optional>
 
 namespace fcm_cli {
 namespace {
@@ -59,7 +64,65 @@ struct TrainArgs {
   bool resume = false;
   std::int64_t stop_at = -1;  // --stop-at: the last step of this invocation (-1: the config's optim.steps)
   int threads = 1;            // --threads: fcm::set_compute_threads (0: every hardware thread)
+  tr::DataParallelConfig parallel;  // --micro-batches, --reduction, --bucket-mb
+  std::string reduction = "ordered";
+  double bucket_mb = 4;
+  tr::Communicator* comm = nullptr;  // set under mpirun (docs/distributed.md); nullptr: one process
+  int rank = 0;
+  bool leader() const { return rank == 0; }  // rank 0 writes the run directory and the logs
 };
+
+// Rank 0 does f (checks, the files of the run directory); then every rank learns whether it failed, so the
+// others stop with it instead of reading what was not written.
+template <class F>
+void on_leader(const TrainArgs& a, const std::string& doing, F&& f) {
+  if (!a.comm) return f();
+  std::string error;
+  std::exception_ptr failure;
+  if (a.leader()) {
+    try {
+      f();
+    } catch (const std::exception& e) {
+      error = e.what();
+      failure = std::current_exception();
+    }
+  }
+  tr::agree(*a.comm, error, failure, doing);
+}
+
+// Every rank does f (reading the config or the data, where a failure is usually the same on every rank);
+// then they agree: if any failed, rank 0 reports (its own error, or the failed rank's) and the others stop
+// silently, so the job prints one message. Returns f's result.
+template <class F>
+auto on_all(const TrainArgs& a, const std::string& doing, F&& f) -> decltype(f()) {
+  if (!a.comm) return f();
+  std::optional<decltype(f())> result;
+  std::string error;
+  std::exception_ptr failure;
+  try {
+    result.emplace(f());
+  } catch (const std::exception& e) {
+    error = e.what();
+    failure = std::current_exception();
+  }
+  tr::agree(*a.comm, error, failure, doing);
+  return std::move(*result);
+}
+
+// The trainer's place in the group, its log (rank 0's only) and progress lines.
+template <class Trainer>
+std::unique_ptr<std::ofstream> attach(Trainer& trainer, const TrainArgs& a, const fs::path& stage_dir) {
+  trainer.set_data_parallel(a.comm, a.parallel);
+  if (!a.leader()) return nullptr;
+  auto csv = std::make_unique<std::ofstream>(open_training_log(stage_dir / "log.csv", a.resume, trainer.step()));
+  trainer.set_log(csv.get());
+  trainer.set_progress(&std::cerr);
+  if (a.comm || a.parallel.micro_batches > 1)
+    std::cerr << "flowcomotion: data-parallel, " << (a.comm ? a.comm->describe() : std::string("one process")) << " x "
+              << a.parallel.micro_batches << " micro-batch(es) = " << trainer.shards() << " shards per batch, "
+              << a.reduction << " reduction" << std::endl;
+  return csv;
+}
 
 // The step this invocation stops after: --stop-at (checkpointed there, to continue with --resume), else the end.
 std::int64_t stop_step(const TrainArgs& a, std::int64_t steps) { return a.stop_at < 0 ? steps : std::min(a.stop_at, steps); }
@@ -93,13 +156,14 @@ class HumanML3DSource {
 
 // The split of a HumanML3D root, printing how many listed files the length filter (or a caption-less
 // segment cut) left out.
-fcm::data::HumanML3DDataset load_humanml3d_split(const fs::path& root, const std::string& split) {
+fcm::data::HumanML3DDataset load_humanml3d_split(const fs::path& root, const std::string& split, bool say = true) {
   fcm::data::HumanML3DConfig hc;
   hc.lazy = true;  // the real HumanML3D is several GB of features: read each sample when it is drawn
   fcm::data::check_humanml3d_split_widths(root, split, hc);
   fcm::data::HumanML3DDataset ds(root, split, hc);
   const size_t listed = fcm::data::read_split_file(root / (split + ".txt")).size();
-  std::cerr << "flowcomotion: " << split << ".txt: " << ds.size() << " entries from " << ds.file_count() << " of " << listed
+  if (say)
+    std::cerr << "flowcomotion: " << split << ".txt: " << ds.size() << " entries from " << ds.file_count() << " of " << listed
             << " listed files; filtered " << (listed - ds.file_count()) << " (length outside [" << hc.min_length << ", "
             << hc.max_length << ") frames)" << std::endl;
   return ds;
@@ -138,11 +202,12 @@ void write_humanml3d_statistics(const fs::path& out, const fs::path& root, const
 template <class R, class DS>
 void train_with(const tr::TrainConfig& cfg, const TrainArgs& a, const DS& ds) {
   const fs::path out = a.out, stage_dir = out / ("stage" + std::to_string(a.stage));
-  if (a.stage == 1 && !a.resume) {
-    if constexpr (std::is_same_v<DS, BandaiDataset>) write_statistics(out, ds);
-    else write_humanml3d_statistics(out, a.data, ds);
-    fcm::write_checksums(out, {fcm::run::kConfigFile, fcm::run::kMeanFile, fcm::run::kStdFile});
-  }
+  if (a.stage == 1 && !a.resume)
+    on_leader(a, "writing the run's statistics", [&] {
+      if constexpr (std::is_same_v<DS, BandaiDataset>) write_statistics(out, ds);
+      else write_humanml3d_statistics(out, a.data, ds);
+      fcm::write_checksums(out, {fcm::run::kConfigFile, fcm::run::kMeanFile, fcm::run::kStdFile});
+    });
   const motion::Normalizer norm = run_normalizer(out, cfg.data.feat_bias);
   fcm::data::BatchConfig bc;
   bc.batch_size = cfg.data.batch_size;
@@ -157,9 +222,7 @@ void train_with(const tr::TrainConfig& cfg, const TrainArgs& a, const DS& ds) {
   tr::Trainer<R, DS> trainer(cfg, a.stage, model, batcher, loss);
   if (a.resume) trainer.load(stage_dir);
   fs::create_directories(stage_dir);
-  std::ofstream csv = open_training_log(stage_dir / "log.csv", a.resume, trainer.step());
-  trainer.set_log(&csv);
-  trainer.set_progress(&std::cerr);
+  const auto csv = attach(trainer, a, stage_dir);
   trainer.run(stop_step(a, cfg.optim.steps), stage_dir);
 }
 
@@ -199,7 +262,7 @@ void train_flow_with(const tr::TrainConfig& cfg, const TrainArgs& a, const tr::L
   tr::FlowHead<Block> head(vocab, cfg.flow, cfg.model.z_dim());
   fcm::initialize<float>(head, fcm::data::seed_of(cfg.seed, 3));
   if (!a.resume) {
-    std::cerr << "flowcomotion: latent statistics over the training clips" << std::endl;
+    if (a.leader()) std::cerr << "flowcomotion: latent statistics over the training clips" << std::endl;
     const auto [mean, sd] = tr::latent_statistics<float>(encode, cfg.model.z_dim(), batcher);
     head.set_latent_statistics(mean, sd);
   }
@@ -207,10 +270,10 @@ void train_flow_with(const tr::TrainConfig& cfg, const TrainArgs& a, const tr::L
   trainer.keep_in_checkpoint(fcm::run::kConfigFile);
   if (a.resume) trainer.load(stage_dir);
   fs::create_directories(stage_dir);
-  if (!a.resume) fcm::write_file_atomically(stage_dir / "config.json", tr::to_json(cfg).dump(2) + "\n");
-  std::ofstream csv = open_training_log(stage_dir / "log.csv", a.resume, trainer.step());
-  trainer.set_log(&csv);
-  trainer.set_progress(&std::cerr);
+  on_leader(a, "writing the stage's config.json", [&] {
+    if (!a.resume) fcm::write_file_atomically(stage_dir / "config.json", tr::to_json(cfg).dump(2) + "\n");
+  });
+  const auto csv = attach(trainer, a, stage_dir);
   trainer.run(stop_step(a, cfg.flow.optim.steps), stage_dir);
 }
 
@@ -274,20 +337,22 @@ std::vector<fcm::data::BandaiClip> split_clips(const tr::TrainConfig& cfg, const
 // Training on a HumanML3D-format root (module comment).
 void run_train_humanml3d(const tr::TrainConfig& cfg, const TrainArgs& a) {
   const fs::path out = a.out, root = a.data;
-  const fcm::data::HumanML3DDataset train_set = load_humanml3d_split(root, "train");
+  const fcm::data::HumanML3DDataset train_set = on_all(a, "reading the training split", [&] { return load_humanml3d_split(root, "train", a.leader()); });
   const HumanML3DSource ds(train_set, cfg.data.max_clips);
   if (ds.size() == 0) throw fcm::FormatError("--data " + a.data + ": no training entries in " + (root / "train.txt").string());
   std::optional<fcm::data::HumanML3DDataset> held_set;
   std::optional<HumanML3DSource> test_ds;
   if (a.stage == 3) {
     const bool has_val = fs::is_regular_file(root / "val.txt") && !fcm::data::read_split_file(root / "val.txt").empty();
-    held_set.emplace(load_humanml3d_split(root, has_val ? "val" : "test"));
+    held_set.emplace(on_all(a, "reading the held-out split", [&] { return load_humanml3d_split(root, has_val ? "val" : "test", a.leader()); }));
     test_ds.emplace(*held_set, cfg.data.max_clips);
     if (test_ds->size() == 0) throw fcm::FormatError("--data " + a.data + ": no held-out entries in " + (has_val ? "val.txt" : "test.txt"));
   }
-  fs::create_directories(out);
-  if (a.stage == 1 && !a.resume) fcm::write_file_atomically(out / "config.json", tr::to_json(cfg).dump(2) + "\n");
-  std::cerr << "flowcomotion: training on " << ds.size() << " HumanML3D entries" << std::endl;
+  on_leader(a, "writing the run's config.json", [&] {
+    fs::create_directories(out);
+    if (a.stage == 1 && !a.resume) fcm::write_file_atomically(out / "config.json", tr::to_json(cfg).dump(2) + "\n");
+  });
+  if (a.leader()) std::cerr << "flowcomotion: training on " << ds.size() << " HumanML3D entries" << std::endl;
   fcm::run::visit_representation<float>(cfg.representation, [&]<class R>(std::type_identity<R>) {
     if (a.stage == 3)
       train_stage3_with<R, HumanML3DSource>(cfg, a, ds, *test_ds);
@@ -310,28 +375,35 @@ void check_components(const tr::TrainConfig& cfg, const TrainArgs& a) {
                      fcm::choices_text(fcm::run::kObjectiveNames) + ")");
 }
 
-void run_train(const TrainArgs& a) {
+void run_train_in_group(const TrainArgs& a) {
   keep_freed_memory();
   fcm::set_compute_threads(a.threads);
-  const tr::TrainConfig cfg = tr::load_config(a.config);
-  check_components(cfg, a);
+  const tr::TrainConfig cfg = on_all(a, "reading the config", [&] {
+    tr::TrainConfig c = tr::load_config(a.config);
+    check_components(c, a);
+    if (!fs::is_directory(a.data)) throw UsageError("--data " + a.data + ": not a directory");
+    return c;
+  });
   const fs::path out = a.out;
-  if (!fs::is_directory(a.data)) throw UsageError("--data " + a.data + ": not a directory");
-  check_run_directory(cfg, a);
+  on_leader(a, "checking the run directory", [&] { check_run_directory(cfg, a); });
   if (fcm::data::is_humanml3d_root(a.data)) return run_train_humanml3d(cfg, a);
-  const std::vector<fcm::data::BandaiClip> clips = split_clips(cfg, a, fcm::data::Split::train, "training");
-  fs::create_directories(out);
-  if (a.stage == 1 && !a.resume) fcm::write_file_atomically(out / "config.json", tr::to_json(cfg).dump(2) + "\n");
+  const std::vector<fcm::data::BandaiClip> clips =
+      on_all(a, "listing the clips", [&] { return split_clips(cfg, a, fcm::data::Split::train, "training"); });
+  on_leader(a, "writing the run's config.json", [&] {
+    fs::create_directories(out);
+    if (a.stage == 1 && !a.resume) fcm::write_file_atomically(out / "config.json", tr::to_json(cfg).dump(2) + "\n");
+  });
+  // Ranks share the cache: its entries are written atomically under per-process names (fcm/data/cache.hpp).
   fcm::data::FeatureCache cache({out / "cache", "bandai", "fps=20;target=frame0", kFeatureCodeVersion},
                                 [](const fs::path& p) { return tr::bandai_clip_features(p); });
   const fcm::data::BandaiDatasetConfig dataset_config{0, 16, 4};
-  std::cerr << "flowcomotion: loading " << clips.size() << " clips" << std::endl;
-  const BandaiDataset ds(clips, cache.as_processor(), dataset_config);
+  if (a.leader()) std::cerr << "flowcomotion: loading " << clips.size() << " clips" << std::endl;
+  const BandaiDataset ds = on_all(a, "loading the training clips", [&] { return BandaiDataset(clips, cache.as_processor(), dataset_config); });
   std::optional<BandaiDataset> test_ds;
   if (a.stage == 3) {
     const std::vector<fcm::data::BandaiClip> test = split_clips(cfg, a, fcm::data::Split::test, "held-out");
-    std::cerr << "flowcomotion: loading " << test.size() << " held-out clips" << std::endl;
-    test_ds.emplace(test, cache.as_processor(), dataset_config);
+    if (a.leader()) std::cerr << "flowcomotion: loading " << test.size() << " held-out clips" << std::endl;
+    test_ds.emplace(on_all(a, "loading the held-out clips", [&] { return BandaiDataset(test, cache.as_processor(), dataset_config); }));
   }
   fcm::run::visit_representation<float>(cfg.representation, [&]<class R>(std::type_identity<R>) {
     if (a.stage == 3)
@@ -339,6 +411,36 @@ void run_train(const TrainArgs& a) {
     else
       train_with<R, BandaiDataset>(cfg, a, ds);
   });
+}
+
+// Under mpirun (built with the fcm::mpi component): one rank of a data-parallel run. A RankError on a rank
+// other than 0 is the group stopping for a failure rank 0 reports: that rank exits with status 1 silently.
+void run_train(TrainArgs a) {
+  if (a.reduction != "ordered" && a.reduction != "allreduce")
+    throw UsageError("--reduction " + a.reduction + ": expected ordered or allreduce");
+  a.parallel.reduction = a.reduction == "ordered" ? tr::GradientReduction::Ordered : tr::GradientReduction::Allreduce;
+  if (!(a.bucket_mb > 0)) throw UsageError("--bucket-mb must be positive");
+  a.parallel.bucket_bytes = static_cast<std::size_t>(a.bucket_mb * 1048576.0);
+#ifdef FCM_WITH_MPI
+  if (tr::launched_by_mpi()) {
+    tr::MpiSession session(nullptr, nullptr);
+    tr::MpiCommunicator comm;
+    a.comm = &comm;
+    a.rank = comm.rank();
+    try {
+      run_train_in_group(a);
+    } catch (const fcm::train::RankError&) {
+      if (a.rank == 0) throw;
+      throw SilentFailure();
+    }
+    return;
+  }
+#else
+  if (const char* n = std::getenv("OMPI_COMM_WORLD_SIZE"); n && std::string(n) != "1")
+    throw UsageError("started by mpirun with " + std::string(n) + " ranks, but this flowcomotion was built without "
+                     "MPI: install libopenmpi-dev and reconfigure (cmake finds MPI and builds the fcm::mpi component)");
+#endif
+  run_train_in_group(a);
 }
 
 }  // namespace
@@ -364,6 +466,16 @@ void add_train(CLI::App& app) {
                   "threads of the matrix products (default 1; 0: every hardware thread); the result is the same "
                   "bit for bit at any count")
       ->check(CLI::Range(0, 1024));
+  cmd->add_option("--micro-batches", a->parallel.micro_batches,
+                  "shards each batch is computed in, per rank (gradient accumulation: the same steps with less memory); "
+                  "under mpirun, ranks x micro-batches shards")
+      ->check(CLI::Range(1, 4096));
+  cmd->add_option("--reduction", a->reduction,
+                  "ordered (default): shards' gradients added in batch order, the same bit for bit for any ranks x "
+                  "micro-batches of one product; allreduce: MPI_Allreduce, less traffic")
+      ->check(CLI::IsMember({"ordered", "allreduce"}));
+  cmd->add_option("--bucket-mb", a->bucket_mb, "size of the gradient buckets exchanged between ranks, in MiB (default 4)")
+      ->check(CLI::PositiveNumber);
   cmd->callback([a] { run_train(*a); });
 }
 

@@ -544,7 +544,12 @@ class TrainLoop {
     *progress_ << "stage " << stage_ << " step " << r.step << "/" << optim_.steps << "  " << std::setprecision(4);
     self().describe(*progress_, r);
     *progress_ << "  lr " << r.lr << "  " << std::setprecision(0) << std::fixed << r.frames_per_s
-               << " frames/s  ETA " << eta << " s" << std::defaultfloat << std::endl;
+               << " frames/s  ETA " << eta << " s" << std::defaultfloat;
+    if (shards() > 1)  // where a data-parallel step's time went (StepTimes; docs/distributed.md)
+      *progress_ << std::setprecision(2) << std::fixed << "  [shards " << shards() << ": compute " << 1e3 * times_.compute
+                 << " ms, wait + records " << 1e3 * times_.other << " ms, gradients " << 1e3 * times_.reduce << " ms]"
+                 << std::defaultfloat;
+    *progress_ << std::endl;
   }
 
   const std::string& who() const { return plan_.who(); }
