@@ -11,11 +11,17 @@
 #include "fcm/train/data_parallel.hpp"
 #include "fcm/train/trainer.hpp"
 #include "support/paths.hpp"
+#include "support/tiny_config.hpp"
 
 #include <algorithm>
+#include <barrier>
 #include <cmath>
+#include <cstring>
 #include <filesystem>
 #include <memory>
+#include <thread>
+
+#include <unistd.h>
 
 namespace fs = std::filesystem;
 using namespace fcm;
@@ -24,18 +30,9 @@ using namespace fcm::train;
 namespace {
 
 TrainConfig small_config() {
-  TrainConfig c;
+  TrainConfig c = fcm::test::tiny_three_stage_config();
   c.seed = 11;
-  c.model.d_model = 16;
-  c.model.layers = 1;
-  c.model.heads = 2;
-  c.model.mlp_hidden = 32;
   c.model.dropout = 0.1;
-  c.model.max_latent_len = 32;
-  c.model.token_dim = 8;
-  c.model.latent_dim = 8;
-  c.model.codebook_size = 32;
-  c.model.scales = {4, 2, 1};
   c.optim.lr = 2e-3;
   c.optim.warmup_steps = 4;
   c.optim.steps = 24;
@@ -131,6 +128,45 @@ Run<R> train_run(const TrainConfig& cfg, int steps, int micro_batches,
     for (auto& [n, m] : snapshot(*trainer.distiller())) run.params["distill." + n] = m;
   return run;
 }
+
+// Ranks as threads of one process: a Communicator whose collectives meet at a barrier. Each rank posts its
+// buffer, waits for all, reads every rank's (in rank order), and waits again before the buffers may change.
+class ThreadGroup {
+ public:
+  explicit ThreadGroup(int n) : n_(n), posted_(static_cast<size_t>(n)), sync_(n) {}
+  class Rank final : public Communicator {
+   public:
+    Rank(ThreadGroup& g, int r) : g_(g), r_(r) {}
+    int rank() const override { return r_; }
+    int size() const override { return g_.n_; }
+    void allgather(const void* in, std::size_t bytes, void* out) override {
+      g_.posted_[static_cast<size_t>(r_)] = in;
+      g_.sync_.arrive_and_wait();
+      for (int q = 0; q < g_.n_; ++q) std::memcpy(static_cast<char*>(out) + static_cast<size_t>(q) * bytes, g_.posted_[static_cast<size_t>(q)], bytes);
+      g_.sync_.arrive_and_wait();
+    }
+    void allreduce_sum(float* data, std::size_t n) override { reduce(data, n); }
+    void allreduce_sum(double* data, std::size_t n) override { reduce(data, n); }
+    std::string describe() const override { return "threads"; }
+
+   private:
+    template <class P>
+    void reduce(P* data, std::size_t n) {
+      std::vector<P> all(n * static_cast<size_t>(g_.n_)), sum(n, P(0));
+      allgather(data, n * sizeof(P), all.data());
+      for (int q = 0; q < g_.n_; ++q)
+        for (size_t i = 0; i < n; ++i) sum[i] += all[static_cast<size_t>(q) * n + i];
+      std::copy(sum.begin(), sum.end(), data);
+    }
+    ThreadGroup& g_;
+    int r_;
+  };
+
+ private:
+  int n_;
+  std::vector<const void*> posted_;
+  std::barrier<> sync_;
+};
 
 }  // namespace
 
@@ -275,4 +311,55 @@ TEMPLATE_TEST_CASE("data-parallel: micro-batches train as the whole batch does",
   // One process: the Allreduce reduction adds the shards in the same order as Ordered.
   const Run<R> ordered = train_run<R>(cfg, 6, 2), allreduce = train_run<R>(cfg, 6, 2, GradientReduction::Allreduce);
   CHECK(largest_difference(ordered.params, allreduce.params).first == 0.0);
+}
+
+TEST_CASE("data-parallel: ranks that hold different parameters stop at the checkpoint, nothing written",
+          "[data-parallel][real]") {
+  const RealData& d = real_data();
+  TrainConfig cfg = small_config();
+  const data::Batcher<data::BandaiDataset> batcher(*d.dataset, batch_config(cfg), &d.norm);
+  const KinematicLoss<float> loss(cfg.loss.stage1, d.norm);
+  const fs::path dir = fs::temp_directory_path() / ("fcm-digest-" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  const Run<HybridRepr<float>> micro = train_run<HybridRepr<float>>(cfg, 4, 2);
+  for (const bool perturb : {false, true}) {
+    INFO((perturb ? "rank 1's parameters changed" : "the same parameters"));
+    ThreadGroup group(2);
+    std::vector<std::string> errors(2);
+    std::vector<std::map<std::string, Matrix<float>>> params(2);
+    std::vector<std::thread> ranks;
+    for (int r = 0; r < 2; ++r)
+      ranks.emplace_back([&, r] {
+        ThreadGroup::Rank comm(group, r);
+        Autoencoder<HybridRepr<float>> model(cfg.model);
+        initialize<float>(model, cfg.seed);
+        Trainer<HybridRepr<float>, data::BandaiDataset> trainer(cfg, 1, model, batcher, loss);
+        trainer.set_data_parallel(&comm);
+        try {
+          for (int s = 0; s < 4; ++s) trainer.train_step();
+          params[static_cast<size_t>(r)] = snapshot(model);
+          if (perturb && r == 1) named_parameters<float>(model)[3].second->value(0, 0) += 1e-3f;
+          trainer.save(dir / (perturb ? "bad" : "good"));
+        } catch (const RankError& e) {
+          errors[static_cast<size_t>(r)] = e.what();
+        }
+      });
+    for (auto& t : ranks) t.join();
+    // Two ranks as threads compute what one process with 2 micro-batches computes, bit for bit.
+    for (const auto& [name, v] : params[0]) {
+      INFO(name);
+      CHECK(params[1].at(name) == v);
+      CHECK(micro.params.at(name) == v);
+    }
+    if (perturb) {
+      for (const std::string& e : errors) CHECK_THAT(e, Catch::Contains("the ranks hold different parameters") &&
+                                                          Catch::Contains("the checkpoint was not written"));
+      CHECK_FALSE(fs::exists(dir / "bad" / "model.safetensors"));
+    } else {
+      CHECK(errors[0].empty());
+      CHECK(errors[1].empty());
+      CHECK(fs::exists(dir / "good" / "model.safetensors"));
+    }
+  }
+  fs::remove_all(dir);
 }

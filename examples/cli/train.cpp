@@ -384,6 +384,19 @@ void run_train_in_group(const TrainArgs& a) {
     if (!fs::is_directory(a.data)) throw UsageError("--data " + a.data + ": not a directory");
     return c;
   });
+  if (a.comm) {  // every rank must train the same thing: a config that differs on one machine stops the job here
+    const std::string mine = tr::to_json(cfg).dump() + "\nstage " + std::to_string(a.stage) + (a.resume ? " resume" : "") +
+                             " micro-batches " + std::to_string(a.parallel.micro_batches) + " reduction " + a.reduction;
+    const std::vector<char> bytes(mine.begin(), mine.end());
+    const auto all = tr::allgather_bytes(*a.comm, bytes);
+    for (size_t r = 1; r < all.size(); ++r)
+      if (all[r] != all[0]) {
+        const std::string m = "rank " + std::to_string(r) + " was started with another configuration than rank 0 "
+                              "(the --config contents, --stage, --resume, --micro-batches or --reduction differ)";
+        if (a.leader()) throw UsageError(m);
+        throw tr::RankError(m);
+      }
+  }
   const fs::path out = a.out;
   on_leader(a, "checking the run directory", [&] { check_run_directory(cfg, a); });
   if (fcm::data::is_humanml3d_root(a.data)) return run_train_humanml3d(cfg, a);

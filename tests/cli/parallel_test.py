@@ -7,7 +7,9 @@
 - a rank killed (SIGKILL) mid-run: the job ends with an error, the last checkpoint verifies (sha256sum -c), and a
   second launch resumes to the uninterrupted run's files;
 - a data error on one rank (a motion file replaced mid-run): one error line naming the file, the last
-  checkpoint intact, and the run resumes once the file is back.
+  checkpoint intact, and the run resumes once the file is back;
+- ranks started with different configs (MPMD) stop before training with one message, nothing written.
+(Ranks whose parameters differ at a checkpoint: tests/train_parallel_test.cpp, ranks as threads.)
 Run by ctest (examples/CMakeLists.txt) when the tool was built with MPI:
     /usr/bin/python3 tests/cli/parallel_test.py --binary build/examples/flowcomotion --data-dir ../shared/data
 """
@@ -247,6 +249,20 @@ with tempfile.TemporaryDirectory() as tmp:
         verify_checksums(os.path.join(killed, "stage1"), "killed rank")
         run(2, long_path, killed, 1, "--resume")
         same_files(d("long-ref"), killed, 1, "killed rank 1, resumed")
+
+    # ---- ranks started differently (MPMD: one command per rank): a config that differs on one machine
+    other = json.loads(json.dumps(cfg))
+    other["seed"] = cfg["seed"] + 1
+    other_path = d("other.json")
+    json.dump(other, open(other_path, "w"))
+    mpmd = [args.mpirun, "-np", "1", *command(None, cfg_path, d("mpmd"), 1), ":", "-np", "1",
+            *command(None, other_path, d("mpmd"), 1)]
+    p = subprocess.run(mpmd, capture_output=True, text=True, env=dict(os.environ, **MPI_ENV), timeout=300)
+    lines = error_lines(p.stderr)
+    if p.returncode == 0 or len(lines) != 1 or "rank 1 was started with another configuration" not in lines[0]:
+        failures.append(f"ranks with different configs: exit {p.returncode}, expected one error line, got:\n{p.stderr[-1500:]}")
+    if os.path.exists(os.path.join(d("mpmd"), "stage1", "model.safetensors")):
+        failures.append("ranks with different configs: a checkpoint was written")
 
     # ---- a data error on one rank: a HumanML3D-format root read lazily, one motion file replaced mid-run by one
     # of another length (the dataset checks each file it reads against what it listed)

@@ -12,3 +12,12 @@ else()
 endif()
 add_executable(consumer main.cpp)
 target_link_libraries(consumer PRIVATE fcm::fcm)
+
+# The optional MPI component, when the installation (or the vendored tree) has it: a data-parallel program.
+if(NOT FCM_SOURCE_DIR)
+  find_package(fcm 0.1 CONFIG OPTIONAL_COMPONENTS mpi)
+endif()
+if(TARGET fcm::mpi)
+  add_executable(consumer_mpi main_mpi.cpp)
+  target_link_libraries(consumer_mpi PRIVATE fcm::mpi)
+endif()
