@@ -77,6 +77,20 @@ class Rng {
     return rows / n;
   }
 
+  // f(r, c, key, index) for every element of a row-major [rows, cols] matrix that stacks the samples' rows
+  // equally: key is row r's sample key (one fresh sample_keys() per call) and index = (row within the sample)
+  // * cols + c, the counter of keyed_uniform / keyed_normal. Needs per-sample streams.
+  template <class F>
+  void for_each_keyed(std::ptrdiff_t rows, std::ptrdiff_t cols, F&& f) {
+    const std::ptrdiff_t per = rows_per_sample(rows);
+    const std::vector<std::uint64_t> keys = sample_keys();
+    for (std::ptrdiff_t r = 0; r < rows; ++r) {
+      const std::uint64_t key = keys[static_cast<std::size_t>(r / per)];
+      const auto base = static_cast<std::uint64_t>((r % per) * cols);
+      for (std::ptrdiff_t c = 0; c < cols; ++c) f(r, c, key, base + static_cast<std::uint64_t>(c));
+    }
+  }
+
   // One key per sample stream (one draw from each), for the counter-based draws below. A padded [B*T, D]
   // matrix filled by keyed_uniform(key_b, t * D + d) holds the same values in sample b's first rows whatever
   // T is, and the next draw from stream b does not depend on T either: a shard, padded to its own longest

@@ -36,13 +36,10 @@ class Dropout {
     const T keep = T(1.0 / (1.0 - p_));
     if (rng.sample_streams() == 0) {
       for (Index i = 0; i < mask.size(); ++i) mask.data()[i] = rng.uniform() < p_ ? T(0) : keep;
-    } else {  // per-sample keys: row t of sample b is the same whatever the padding (Rng::sample_keys)
-      const Index per = rng.rows_per_sample(x.rows()), cols = x.cols();
-      const std::vector<std::uint64_t> keys = rng.sample_keys();
-      for (Index r = 0; r < x.rows(); ++r) {
-        const std::uint64_t key = keys[static_cast<size_t>(r / per)], base = static_cast<std::uint64_t>((r % per) * cols);
-        for (Index c = 0; c < cols; ++c) mask(r, c) = keyed_uniform(key, base + static_cast<std::uint64_t>(c)) < p_ ? T(0) : keep;
-      }
+    } else {  // per-sample keys: row t of sample b is the same whatever the padding (Rng::for_each_keyed)
+      rng.for_each_keyed(x.rows(), x.cols(), [&](Index r, Index c, std::uint64_t key, std::uint64_t i) {
+        mask(r, c) = keyed_uniform(key, i) < p_ ? T(0) : keep;
+      });
     }
     Matrix<T> y = (x.array() * mask.array()).matrix();
     if (ctx) ctx->mask = std::move(mask);

@@ -61,18 +61,16 @@ class GaussianBranch {
   }
 
   // h [N, in] -> z_c [N, dim]. eps is drawn row by row for every row (padded ones too), so a batch's noise
-  // depends only on the seed and the shape.
+  // depends only on the seed and the shape (with per-sample streams: on each sample's key and row within it).
   Output forward(const Matrix<T>& h, const Padding& pad, Rng* rng, Context* ctx = nullptr) const {
     if (!rng) return forward_with_noise(h, pad, nullptr, ctx);
     Matrix<T> eps(h.rows(), cfg_.dim);
     if (rng->sample_streams() == 0) {
       for (Index i = 0; i < eps.size(); ++i) eps.data()[i] = static_cast<T>(rng->normal());
-    } else {  // per-sample keys: sample b's noise does not depend on the padding (Rng::sample_keys)
-      const Index per = rng->rows_per_sample(eps.rows()), cols = eps.cols();
-      const std::vector<std::uint64_t> keys = rng->sample_keys();
-      for (Index r = 0; r < eps.rows(); ++r)
-        for (Index c = 0; c < cols; ++c)
-          eps(r, c) = static_cast<T>(keyed_normal(keys[static_cast<size_t>(r / per)], static_cast<std::uint64_t>((r % per) * cols + c)));
+    } else {  // per-sample keys: sample b's noise does not depend on the padding (Rng::for_each_keyed)
+      rng->for_each_keyed(eps.rows(), eps.cols(), [&](Index r, Index c, std::uint64_t key, std::uint64_t i) {
+        eps(r, c) = static_cast<T>(keyed_normal(key, i));
+      });
     }
     return forward_with_noise(h, pad, &eps, ctx);
   }

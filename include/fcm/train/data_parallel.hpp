@@ -189,6 +189,36 @@ inline std::vector<std::vector<char>> allgather_bytes(Communicator& comm, const 
   return out;
 }
 
+// The sum over every shard of the group of `local` (this rank's shards, in order, each the same length: the
+// flattened gradients), identical on every rank. Bucket by bucket of dp.bucket_bytes: Ordered gathers every
+// shard's bucket and adds them in shard order (shard 0 + shard 1 + ...); Allreduce adds this rank's shards,
+// then MPI_Allreduce.
+template <class T>
+std::vector<T> reduce_shards(Communicator& comm, const std::vector<std::vector<T>>& local, const DataParallelConfig& dp) {
+  const std::size_t m = local.size(), n = m > 0 ? local[0].size() : 0, shards = m * static_cast<std::size_t>(comm.size());
+  const std::size_t per = std::max<std::size_t>(1, dp.bucket_bytes / sizeof(T));
+  std::vector<T> sum(n), send, recv;
+  for (std::size_t o = 0; o < n; o += per) {
+    const std::size_t len = std::min(per, n - o);
+    T* out = sum.data() + o;
+    if (dp.reduction == GradientReduction::Ordered) {
+      send.resize(m * len);
+      for (std::size_t i = 0; i < m; ++i) std::copy_n(local[i].data() + o, len, send.data() + i * len);
+      recv.resize(shards * len);
+      comm.allgather(send.data(), m * len * sizeof(T), recv.data());
+      std::copy_n(recv.data(), len, out);
+      for (std::size_t g = 1; g < shards; ++g)
+        for (std::size_t j = 0; j < len; ++j) out[j] += recv[g * len + j];
+    } else {
+      std::copy_n(local[0].data() + o, len, out);
+      for (std::size_t i = 1; i < m; ++i)
+        for (std::size_t j = 0; j < len; ++j) out[j] += local[i][o + j];
+      comm.allreduce_sum(out, len);
+    }
+  }
+  return sum;
+}
+
 // Every rank learns whether any rank failed while `doing` something (error non-empty on that rank; failure
 // its exception): if one did, the whole group stops here. Rank 0 rethrows its own exception if it failed,
 // every other rank throws a RankError naming the first failed rank, so a tool that prints only rank 0's

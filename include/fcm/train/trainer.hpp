@@ -495,32 +495,7 @@ class TrainLoop {
     const auto t2 = clock::now();
 
     // Gradients, bucket by bucket in parameter order.
-    std::vector<T> sum(n);
-    const size_t per = std::max<size_t>(1, dp_.bucket_bytes / sizeof(T));
-    std::vector<T> send, recv;
-    for (size_t o = 0; o < n; o += per) {
-      const size_t len = std::min(per, n - o);
-      if (dp_.reduction == GradientReduction::Ordered) {
-        send.resize(M * len);
-        for (size_t i = 0; i < M; ++i)
-          std::copy(grads[i].begin() + static_cast<std::ptrdiff_t>(o), grads[i].begin() + static_cast<std::ptrdiff_t>(o + len),
-                    send.begin() + static_cast<std::ptrdiff_t>(i * len));
-        recv.resize(n_shards * len);
-        comm.allgather(send.data(), M * len * sizeof(T), recv.data());
-        T* out = sum.data() + o;
-        std::copy(recv.begin(), recv.begin() + static_cast<std::ptrdiff_t>(len), out);
-        for (size_t g = 1; g < n_shards; ++g) {
-          const T* in = recv.data() + g * len;
-          for (size_t j = 0; j < len; ++j) out[j] += in[j];
-        }
-      } else {
-        T* out = sum.data() + o;
-        std::copy(grads[0].begin() + static_cast<std::ptrdiff_t>(o), grads[0].begin() + static_cast<std::ptrdiff_t>(o + len), out);
-        for (size_t i = 1; i < M; ++i)
-          for (size_t j = 0; j < len; ++j) out[j] += grads[i][o + j];
-        comm.allreduce_sum(out, len);
-      }
-    }
+    const std::vector<T> sum = reduce_shards(comm, grads, dp_);
     size_t o = 0;
     for (Parameter<T>* p : params) {
       std::copy(sum.begin() + static_cast<std::ptrdiff_t>(o), sum.begin() + static_cast<std::ptrdiff_t>(o + static_cast<size_t>(p->grad.size())),
