@@ -10,6 +10,7 @@
 #include "fcm/repr/quantizer.hpp"
 #include "fcm/train/data_parallel.hpp"
 #include "fcm/train/trainer.hpp"
+#include "support/bandai_clips.hpp"
 #include "support/paths.hpp"
 #include "support/tiny_config.hpp"
 
@@ -51,31 +52,13 @@ const char* kClips[] = {"dataset-1_bow_active_001",   "dataset-1_walk_normal_002
                         "dataset-1_byebye_angry_001", "dataset-1_dash_normal_001", "dataset-1_kick_normal_001",
                         "dataset-1_walk_happy_001"};
 
-struct RealData {
-  motion::Normalizer norm;
-  std::unique_ptr<data::BandaiDataset> dataset;
-};
-
-const RealData& real_data() {
-  static const RealData d = [] {
-    const fs::path dir = fcm::test::data_dir() / "bandai" / "dataset-1" / "data";
-    std::vector<data::BandaiClip> clips;
-    for (const char* c : kClips) clips.push_back(data::parse_bandai_name(dir / (std::string(c) + ".bvh")));
-    const fs::path h = fcm::test::data_dir() / "humanml3d";
-    RealData r{motion::Normalizer::load(h / "Mean.npy", h / "Std.npy").with_feature_bias(5.0), nullptr};
-    r.dataset = std::make_unique<data::BandaiDataset>(clips, bandai_clip_features);
-    return r;
-  }();
+// A handful of real clips, imported once for the whole file.
+const fcm::test::RealClips& real_data() {
+  static const fcm::test::RealClips d = fcm::test::load_real_clips({std::begin(kClips), std::end(kClips)});
   return d;
 }
 
-data::BatchConfig batch_config(const TrainConfig& c) {
-  data::BatchConfig b;
-  b.batch_size = c.data.batch_size;
-  b.crop.max_length = c.data.max_length;
-  b.seed = c.seed;
-  return b;
-}
+using fcm::test::batch_config;
 
 // Every parameter (trainable or not: the codebook's EMA state, the distiller's teacher and centre).
 template <class M>
@@ -113,7 +96,7 @@ struct Run {
 template <class R>
 Run<R> train_run(const TrainConfig& cfg, int steps, int micro_batches,
                  GradientReduction reduction = GradientReduction::Ordered) {
-  const RealData& d = real_data();
+  const fcm::test::RealClips& d = real_data();
   const data::Batcher<data::BandaiDataset> batcher(*d.dataset, batch_config(cfg), &d.norm);
   const KinematicLoss<float> loss(cfg.loss.stage1, d.norm);
   Autoencoder<R> model(cfg.model);
@@ -226,7 +209,7 @@ TEST_CASE("data-parallel: shards' losses and gradients add up to the whole batch
   for (Index s = 0; s < 3; ++s) CHECK((lb.grad.middleRows(s * 4, 4) - full.grad.middleRows((s + 1) * 5, 4)).cwiseAbs().maxCoeff() < 1e-15);
 
   // The kinematic loss (its derivative terms count len - k per sample) on real features.
-  const RealData& d = real_data();
+  const fcm::test::RealClips& d = real_data();
   const KinematicLoss<double> kin(KinematicLossConfig{}, d.norm);
   const data::Batcher<data::BandaiDataset> batcher(*d.dataset, batch_config(small_config()), &d.norm);
   const std::vector<size_t> idx = {0, 1, 2, 3};
@@ -315,7 +298,7 @@ TEMPLATE_TEST_CASE("data-parallel: micro-batches train as the whole batch does",
 
 TEST_CASE("data-parallel: ranks that hold different parameters stop at the checkpoint, nothing written",
           "[data-parallel][real]") {
-  const RealData& d = real_data();
+  const fcm::test::RealClips& d = real_data();
   TrainConfig cfg = small_config();
   const data::Batcher<data::BandaiDataset> batcher(*d.dataset, batch_config(cfg), &d.norm);
   const KinematicLoss<float> loss(cfg.loss.stage1, d.norm);

@@ -6,6 +6,7 @@
 #include "fcm/train/config.hpp"
 #include "fcm/testing/gradcheck.hpp"
 #include "fcm/train/trainer.hpp"
+#include "support/bandai_clips.hpp"
 #include "support/paths.hpp"
 
 #include <filesystem>
@@ -46,31 +47,12 @@ const char* kClips[] = {"dataset-1_bow_active_001", "dataset-1_walk_normal_002",
                         "dataset-1_byebye_angry_001", "dataset-1_dash_normal_001"};
 
 // A handful of real clips, imported once for the whole file.
-struct RealData {
-  motion::Normalizer norm;
-  std::unique_ptr<data::BandaiDataset> dataset;
-};
-
-const RealData& real_data() {
-  static const RealData d = [] {
-    const fs::path dir = fcm::test::data_dir() / "bandai" / "dataset-1" / "data";
-    std::vector<data::BandaiClip> clips;
-    for (const char* c : kClips) clips.push_back(data::parse_bandai_name(dir / (std::string(c) + ".bvh")));
-    const fs::path h = fcm::test::data_dir() / "humanml3d";
-    RealData r{motion::Normalizer::load(h / "Mean.npy", h / "Std.npy").with_feature_bias(5.0), nullptr};
-    r.dataset = std::make_unique<data::BandaiDataset>(clips, bandai_clip_features);
-    return r;
-  }();
+const fcm::test::RealClips& real_data() {
+  static const fcm::test::RealClips d = fcm::test::load_real_clips({std::begin(kClips), std::end(kClips)});
   return d;
 }
 
-data::BatchConfig batch_config(const TrainConfig& c) {
-  data::BatchConfig b;
-  b.batch_size = c.data.batch_size;
-  b.crop.max_length = c.data.max_length;
-  b.seed = c.seed;
-  return b;
-}
+using fcm::test::batch_config;
 
 template <class R>
 std::map<std::string, Matrix<float>> snapshot(Autoencoder<R>& m) {
@@ -127,7 +109,7 @@ TEST_CASE("train config: paper defaults, strict keys, round trip", "[train][conf
 }
 
 TEST_CASE("train stage 1 hybrid reduces the loss on real Bandai clips", "[train][real]") {
-  const RealData& d = real_data();
+  const fcm::test::RealClips& d = real_data();
   REQUIRE(d.dataset->size() == std::size(kClips));
   const TrainConfig cfg = tiny_config();
   const data::Batcher<data::BandaiDataset> batcher(*d.dataset, batch_config(cfg), &d.norm);
@@ -164,7 +146,7 @@ TEST_CASE("train stage 1 hybrid reduces the loss on real Bandai clips", "[train]
 }
 
 TEST_CASE("train stage 2 fine-tunes only the decoder", "[train][real]") {
-  const RealData& d = real_data();
+  const fcm::test::RealClips& d = real_data();
   TrainConfig cfg = tiny_config();
   cfg.optim.steps = 5;
   cfg.optim.warmup_steps = 1;
@@ -194,7 +176,7 @@ TEST_CASE("train stage 2 fine-tunes only the decoder", "[train][real]") {
 TEMPLATE_TEST_CASE("train resume from a checkpoint is bit-exact", "[train][resume]", HybridRepr<float>,
                    TokenOnlyRepr<float>, LatentOnlyRepr<float>) {
   using R = TestType;
-  const RealData& d = real_data();
+  const fcm::test::RealClips& d = real_data();
   TrainConfig cfg = tiny_config();
   cfg.optim.steps = 16;
   cfg.optim.warmup_steps = 4;
@@ -257,7 +239,7 @@ TEMPLATE_TEST_CASE("train resume from a checkpoint is bit-exact", "[train][resum
 }
 
 TEST_CASE("train stops at the first non-finite loss before the update, naming step and loss", "[train][numerics]") {
-  const RealData& d = real_data();
+  const fcm::test::RealClips& d = real_data();
   TrainConfig cfg = tiny_config();
   cfg.optim.lr = 1e30;  // one AdamW step moves every parameter by ~1e30: the next forward overflows float
   cfg.optim.min_lr = 0;
@@ -402,7 +384,7 @@ TEST_CASE("train distillation gradients match finite differences in double", "[t
 }
 
 TEST_CASE("train stage 1 distillation: logged, scheduled, teacher follows the student", "[train][distill][real]") {
-  const RealData& d = real_data();
+  const fcm::test::RealClips& d = real_data();
   TrainConfig cfg = tiny_config();
   cfg.optim.steps = 12;
   cfg.optim.warmup_steps = 2;

@@ -72,24 +72,6 @@ struct TrainArgs {
   bool leader() const { return rank == 0; }  // rank 0 writes the run directory and the logs
 };
 
-// Rank 0 does f (checks, the files of the run directory); then every rank learns whether it failed, so the
-// others stop with it instead of reading what was not written.
-template <class F>
-void on_leader(const TrainArgs& a, const std::string& doing, F&& f) {
-  if (!a.comm) return f();
-  std::string error;
-  std::exception_ptr failure;
-  if (a.leader()) {
-    try {
-      f();
-    } catch (const std::exception& e) {
-      error = e.what();
-      failure = std::current_exception();
-    }
-  }
-  tr::agree(*a.comm, error, failure, doing);
-}
-
 // Every rank does f (reading the config or the data, where a failure is usually the same on every rank);
 // then they agree: if any failed, rank 0 reports (its own error, or the failed rank's) and the others stop
 // silently, so the job prints one message. Returns f's result.
@@ -107,6 +89,16 @@ auto on_all(const TrainArgs& a, const std::string& doing, F&& f) -> decltype(f()
   }
   tr::agree(*a.comm, error, failure, doing);
   return std::move(*result);
+}
+
+// Rank 0 does f (checks, the files of the run directory); then every rank learns whether it failed, so the
+// others stop with it instead of reading what was not written.
+template <class F>
+void on_leader(const TrainArgs& a, const std::string& doing, F&& f) {
+  on_all(a, doing, [&] {
+    if (a.leader()) f();
+    return true;
+  });
 }
 
 // The trainer's place in the group, its log (rank 0's only) and progress lines.

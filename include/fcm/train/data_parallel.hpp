@@ -223,6 +223,13 @@ std::vector<T> reduce_shards(Communicator& comm, const std::vector<std::vector<T
 // its exception): if one did, the whole group stops here. Rank 0 rethrows its own exception if it failed,
 // every other rank throws a RankError naming the first failed rank, so a tool that prints only rank 0's
 // RankErrors prints one message.
+// Raises rank r's failure (its message `error`) on this rank, as agree() does for the first failed rank.
+[[noreturn]] inline void raise_rank_failure(const Communicator& comm, std::size_t r, const std::string& error,
+                                            const std::exception_ptr& failure, const std::string& doing) {
+  if (failure && comm.rank() == 0) std::rethrow_exception(failure);
+  throw RankError("rank " + std::to_string(r) + " of " + std::to_string(comm.size()) + " failed " + doing + ": " + error);
+}
+
 inline void agree(Communicator& comm, const std::string& error, const std::exception_ptr& failure,
                   const std::string& doing) {
   ByteWriter w;
@@ -231,9 +238,7 @@ inline void agree(Communicator& comm, const std::string& error, const std::excep
   for (std::size_t r = 0; r < all.size(); ++r) {
     ByteReader rd(all[r]);
     const std::string e = rd.get_string();
-    if (e.empty()) continue;
-    if (failure && comm.rank() == 0) std::rethrow_exception(failure);
-    throw RankError("rank " + std::to_string(r) + " of " + std::to_string(all.size()) + " failed " + doing + ": " + e);
+    if (!e.empty()) raise_rank_failure(comm, r, e, failure, doing);
   }
 }
 

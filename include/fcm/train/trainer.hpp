@@ -471,11 +471,8 @@ class TrainLoop {
     for (size_t r = 0; r < all.size(); ++r) {
       ByteReader rd(all[r]);
       const std::string e = rd.get_string();
-      if (!e.empty()) {
-        if (failure && comm.rank() == 0) std::rethrow_exception(failure);
-        throw RankError("rank " + std::to_string(r) + " of " + std::to_string(all.size()) + " failed at step " +
-                        std::to_string(s + 1) + " of " + who() + " stage " + std::to_string(stage_) + ": " + e);
-      }
+      if (!e.empty())
+        raise_rank_failure(comm, r, e, failure, "at step " + std::to_string(s + 1) + " of " + who() + " stage " + std::to_string(stage_));
       for (size_t i = 0; i < M; ++i) {
         terms.push_back(rd.template get_vector<double>());
         all_states.push_back(rd.template get_vector<char>());
